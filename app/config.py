@@ -1,0 +1,594 @@
+"""Typed application config, loaded from YAML.
+
+A config file is a mapping with the sections below; it may name a parent with
+``extends: other.yaml`` (resolved relative to the file).  After the file chain the loader
+applies the per-robot calibration overlay ``configs/calibration/<robot.id>.yaml`` (when it
+exists), then ``--set key.path=value`` overrides.  Every quantity is SI with the unit in the
+key's name.  Any problem raises :class:`ConfigError` whose message is one line naming the
+source, the key path, the bad value and what is allowed.  Validation never touches the network.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import types
+import typing
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "configs"
+DEFAULT_CONFIG = CONFIG_DIR / "sim.yaml"
+URDF_PATH = REPO_ROOT / "drivers" / "dobot" / "nova2.urdf"
+JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+
+# Smallest ServoJ `t` each firmware generation accepts (reference: dobot-nova2.md, ServoJ).
+MIN_SERVO_PERIOD_S = {"v3": 0.02, "v4": 0.02, "v4.6": 0.004}
+
+# Keys a calibration overlay may set; anything else in such a file is refused.
+CALIBRATION_KEYS = (
+    "robot.home_joints_rad",
+    "robot.tool_offset",
+    "safety.workspace_box_m",
+)
+CALIBRATION_META_KEYS = ("calibration",)
+
+
+class ConfigError(ValueError):
+    """A config problem, with a one-line message for the operator."""
+
+
+def _check(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
+    """Field metadata: an inclusive (or, for lo, open) numeric range for the value or each element."""
+    return {"range": (lo, hi, lo_open)}
+
+
+Vec3 = tuple[float, float, float]
+Vec6 = tuple[float, float, float, float, float, float]
+
+
+@dataclass(frozen=True)
+class ToolOffset:
+    translation_m: Vec3 = (0.0, 0.0, 0.0)
+    rotation_axis_angle_rad: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Payload:
+    mass_kg: float = field(default=0.0, metadata=_check(0.0, 2.0))
+    center_of_mass_m: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    id: str = "nova2"
+    address: str = "127.0.0.1"
+    firmware: Literal["v3", "v4", "v4.6"] = "v4.6"
+    dashboard_port: int = field(default=29999, metadata=_check(0, 65535))
+    feedback_port: int = field(default=30004, metadata=_check(0, 65535))
+    # V3 firmware only: motion commands (ServoJ, MovJ) go to this port.
+    motion_port: int = field(default=30003, metadata=_check(0, 65535))
+    connect_timeout_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
+    reply_timeout_s: float = field(default=1.0, metadata=_check(0.0, 60.0, lo_open=True))
+    joint_limits_rad: tuple[tuple[float, float], ...] = (
+        (-6.28, 6.28),
+        (-3.14, 3.14),
+        (-2.79, 2.79),
+        (-6.28, 6.28),
+        (-6.28, 6.28),
+        (-6.28, 6.28),
+    )
+    max_velocity_rad_s: Vec6 = field(default=(1.57,) * 6, metadata=_check(0.0, 3.5, lo_open=True))
+    max_acceleration_rad_s2: Vec6 = field(default=(4.0,) * 6, metadata=_check(0.0, 50.0, lo_open=True))
+    max_jerk_rad_s3: Vec6 = field(default=(40.0,) * 6, metadata=_check(0.0, 2000.0, lo_open=True))
+    # Also the ServoJ `t` sent with every command.
+    servo_period_s: float = field(default=0.008, metadata=_check(0.004, 0.1))
+    servoj_aheadtime: float = field(default=50.0, metadata=_check(20.0, 100.0))
+    servoj_gain: float = field(default=500.0, metadata=_check(200.0, 1000.0))
+    home_joints_rad: Vec6 = (0.0, 0.0, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0)
+    tool_offset: ToolOffset = ToolOffset()
+    payload: Payload = Payload()
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    name: str
+    # "synthetic" (the mock renders it), a /dev/v4l/by-id/... path, a /dev/videoN path or a video file.
+    source: str
+    width: int = field(default=640, metadata=_check(16, 4096))
+    height: int = field(default=480, metadata=_check(16, 4096))
+    fps: int = field(default=30, metadata=_check(1, 240))
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    kind: Literal["can", "tool_do", "none"] = "none"
+    can_interface: str = "virtual"
+    can_channel: str = "nova-uad-gripper"
+    can_bitrate: int = field(default=1_000_000, metadata=_check(10_000, 1_000_000))
+    node_id: int = field(default=1, metadata=_check(0, 0x7F))
+    reply_timeout_s: float = field(default=0.1, metadata=_check(0.0, 5.0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class StateComponent:
+    # What this slice of observation.state holds, e.g. joint_positions / tool_pose / gripper.
+    name: Literal["joint_positions", "joint_velocities", "tool_position", "tool_rotation", "gripper"]
+    size: int = field(metadata=_check(1, 32))
+    unit: Literal["rad", "rad_s", "m", "axis_angle_rad", "fraction"]
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    # Indices into the policy's action vector.
+    translation: tuple[int, ...] = (0, 1, 2)
+    rotation: tuple[int, ...] = (3, 4, 5)
+    joints: tuple[int, ...] = ()
+    gripper: tuple[int, ...] = (6,)
+
+
+@dataclass(frozen=True)
+class FeatureMapping:
+    # observation.images.<key> -> camera name
+    images: dict[str, str] = field(default_factory=dict)
+    state: tuple[StateComponent, ...] = (
+        StateComponent("tool_position", 3, "m"),
+        StateComponent("tool_rotation", 3, "axis_angle_rad"),
+        StateComponent("gripper", 1, "fraction"),
+    )
+    action_dim: int = field(default=7, metadata=_check(1, 32))
+    action_layout: ActionLayout = ActionLayout()
+
+
+ACTION_REPRESENTATIONS = (
+    "ee_chunk_relative",
+    "joint_chunk_relative",
+    "joint_absolute",
+    "ee_absolute",
+    "ee_incremental",
+)
+INCREMENTAL_REPRESENTATIONS = ("ee_incremental",)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    checkpoint_dir: str = "models/tiny-pi05"
+    tokenizer_dir: str = "models/tiny-pi05/tokenizer"
+    device: str = "cpu"
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    torch_threads: int = field(default=0, metadata=_check(0, 256))  # 0: torch's default
+    chunk_size: int = field(default=50, metadata=_check(1, 256))
+    executed_actions: int = field(default=10, metadata=_check(1, 256))
+    action_rate_hz: float = field(default=20.0, metadata=_check(1.0, 500.0))
+    action_representation: Literal[
+        "ee_chunk_relative", "joint_chunk_relative", "joint_absolute", "ee_absolute", "ee_incremental"
+    ] = "ee_chunk_relative"
+    # Frame the ee_* pose changes are expressed in.
+    action_frame: Literal["base", "tool"] = "base"
+    # Chunk-start reference: the measured pose (QActual) or the last commanded one.
+    chunk_reference: Literal["measured", "commanded"] = "measured"
+    features: FeatureMapping = FeatureMapping()
+
+
+@dataclass(frozen=True)
+class UADConfig:
+    mode: Literal["uad", "vanilla", "n1", "rtc"] = "uad"
+    num_steps: int = field(default=10, metadata=_check(1, 100))
+    urgent_steps: int = field(default=1, metadata=_check(1, 100))
+    num_urgent: int | Literal["auto"] = "auto"
+    reconcile: bool = True
+    ghost_correction: bool = False
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    workspace_box_m: tuple[Vec3, Vec3] = ((-0.7, -0.7, 0.0), (0.7, 0.7, 1.0))
+    joint_limit_margin_rad: float = field(default=0.05, metadata=_check(0.0, 0.5))
+    max_tool_speed_m_s: float = field(default=0.5, metadata=_check(0.0, 2.0, lo_open=True))
+    feedback_stale_s: float = field(default=0.024, metadata=_check(0.0, 5.0, lo_open=True))
+    inference_stall_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
+    camera_stale_s: float = field(default=0.5, metadata=_check(0.0, 10.0, lo_open=True))
+    max_queue_lag: int = field(default=8, metadata=_check(1, 64))
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    run_dir: str = "runs"
+    rerun: bool = True
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotConfig = RobotConfig()
+    cameras: tuple[CameraConfig, ...] = ()
+    gripper: GripperConfig = GripperConfig()
+    policy: PolicyConfig = PolicyConfig()
+    uad: UADConfig = UADConfig()
+    safety: SafetyConfig = SafetyConfig()
+    logging: LoggingConfig = LoggingConfig()
+    # Where each top-level key came from, for messages; not part of the config's meaning.
+    sources: tuple[str, ...] = field(default=(), compare=False, repr=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def _merge(base: dict, top: dict, origins: dict, source: str, prefix: str = "") -> dict:
+    """Deep-merge ``top`` over ``base``; record which source set each key path."""
+    out = dict(base)
+    for key, value in top.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value, origins, source, path + ".")
+        else:
+            out[key] = value
+            _mark(origins, path, value, source)
+    return out
+
+
+def _mark(origins: dict, path: str, value: Any, source: str) -> None:
+    origins[path] = source
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _mark(origins, f"{path}.{k}", v, source)
+
+
+def _load_chain(path: Path, origins: dict, seen: tuple[Path, ...] = ()) -> dict:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: extends: circular chain {' -> '.join(map(str, seen + (path,)))}")
+    data = _read_yaml(path)
+    parent = data.pop("extends", None)
+    base: dict = {}
+    if parent is not None:
+        if not isinstance(parent, str):
+            raise ConfigError(f"{path}: extends: must be a file name, got {parent!r}")
+        base = _load_chain(path.parent / parent, origins, seen + (path,))
+    return _merge(base, data, origins, str(path))
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``a.b.c=value`` -> ("a.b.c", YAML-parsed value)."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: expected key.path=value, e.g. uad.num_urgent=4")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {key}: cannot parse value {raw!r} as YAML") from None
+    return key, value
+
+
+def _nest(key: str, value: Any) -> dict:
+    out: Any = value
+    for part in reversed(key.split(".")):
+        out = {part: out}
+    return out
+
+
+def load_config(
+    path: str | Path = DEFAULT_CONFIG,
+    overrides: typing.Sequence[str] = (),
+    calibration_dir: str | Path | None = None,
+) -> Config:
+    """Load, merge and validate a config; raises ConfigError with a one-line message."""
+    path = Path(path)
+    origins: dict[str, str] = {}
+    data = _load_chain(path, origins)
+
+    robot = data.get("robot")
+    robot_id = robot.get("id", RobotConfig.id) if isinstance(robot, dict) else None
+    cal_dir = Path(calibration_dir) if calibration_dir is not None else CONFIG_DIR / "calibration"
+    if isinstance(robot_id, str):
+        cal_path = cal_dir / f"{robot_id}.yaml"
+        if cal_path.exists():
+            data = _merge(data, _calibration_overlay(cal_path), origins, str(cal_path))
+
+    for text in overrides:
+        key, value = parse_override(text)
+        data = _merge(data, _nest(key, value), origins, "--set")
+
+    cfg = _build(Config, data, "", origins, str(path.resolve()))
+    cfg = dataclasses.replace(cfg, sources=tuple(sorted(set(origins.values()))))
+    validate(cfg, origins, str(path.resolve()))
+    return cfg
+
+
+def _calibration_overlay(path: Path) -> dict:
+    data = _read_yaml(path)
+    meta = {k: data.pop(k) for k in CALIBRATION_META_KEYS if k in data}
+    del meta  # date, tool version and residuals are for people; the loader keeps only the values
+    for section, body in data.items():
+        if not isinstance(body, dict):
+            raise ConfigError(f"{path}: {section}: must be a mapping")
+        for key in body:
+            full = f"{section}.{key}"
+            if full not in CALIBRATION_KEYS:
+                raise ConfigError(f"{path}: {full}: a calibration overlay may set only {', '.join(CALIBRATION_KEYS)}")
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# Typed conversion
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        return "true or false"
+    if tp is int:
+        return "an integer"
+    if tp is float:
+        return "a number"
+    if tp is str:
+        return "a string"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0])}"
+        return f"a list of {len(args)} items"
+    if origin is dict:
+        return "a mapping"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    return str(tp)
+
+
+def _fail(origins: dict, default_src: str, path: str, value: Any, allowed: str) -> typing.NoReturn:
+    src = _source_of(origins, path, default_src)
+    raise ConfigError(f"{src}: {path}: bad value {value!r}; expected {allowed}")
+
+
+def _source_of(origins: dict, path: str, default_src: str) -> str:
+    """The file (or --set) that set ``path`` or its nearest parent."""
+    probe = path
+    while probe:
+        if probe in origins:
+            return origins[probe]
+        probe = re.sub(r"(\[\d+\]|\.?[^.\[]+)$", "", probe)
+    return default_src
+
+
+def _convert(tp: Any, value: Any, path: str, origins: dict, src: str, meta: dict | None = None) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, path + ".", origins, src)
+    if origin is Literal:
+        if value not in typing.get_args(tp) or isinstance(value, bool) != any(
+            isinstance(a, bool) for a in typing.get_args(tp)
+        ):
+            _fail(origins, src, path, value, _describe(tp))
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            try:
+                return _convert(arg, value, path, origins, src, meta)
+            except ConfigError:
+                continue
+        _fail(origins, src, path, value, _describe(tp))
+    if tp is bool:
+        if not isinstance(value, bool):
+            _fail(origins, src, path, value, "true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(origins, src, path, value, "an integer")
+        _check_range(value, path, origins, src, meta)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            _fail(origins, src, path, value, "a number")
+        value = float(value)
+        if not math.isfinite(value):
+            _fail(origins, src, path, value, "a finite number")
+        _check_range(value, path, origins, src, meta)
+        return value
+    if tp is str:
+        if not isinstance(value, str) or not value:
+            _fail(origins, src, path, value, "a non-empty string")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            _fail(origins, src, path, value, _describe(tp))
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]", origins, src, meta) for i, v in enumerate(value))
+        if len(value) != len(args):
+            _fail(origins, src, path, value, f"a list of exactly {len(args)} items")
+        return tuple(_convert(a, v, f"{path}[{i}]", origins, src, meta) for i, (a, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        kt, vt = typing.get_args(tp)
+        if not isinstance(value, dict):
+            _fail(origins, src, path, value, "a mapping")
+        return {
+            _convert(kt, k, f"{path}.{k}", origins, src): _convert(vt, v, f"{path}.{k}", origins, src)
+            for k, v in value.items()
+        }
+    raise TypeError(f"unsupported config type {tp!r} at {path}")
+
+
+def _check_range(value: float, path: str, origins: dict, src: str, meta: dict | None) -> None:
+    if not meta or "range" not in meta:
+        return
+    lo, hi, lo_open = meta["range"]
+    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (hi is not None and value > hi)
+    if bad:
+        left = "(" if lo_open else "["
+        src_name = _source_of(origins, path, src)
+        raise ConfigError(f"{src_name}: {path}: value {value!r} out of range; allowed {left}{lo}, {hi}]")
+
+
+def _build(cls: type, data: Any, prefix: str, origins: dict, src: str):
+    path = prefix.rstrip(".") or "<top level>"
+    if not isinstance(data, dict):
+        _fail(origins, src, path, data, "a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "sources"}
+    kwargs = {}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            allowed = ", ".join(fields)
+            raise ConfigError(f"{_source_of(origins, full, src)}: {full}: unknown key; allowed keys here: {allowed}")
+        f = fields[key]
+        kwargs[key] = _convert(hints[key], value, full, origins, src, dict(f.metadata))
+    for name, f in fields.items():
+        if name not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{_source_of(origins, prefix.rstrip('.'), src)}: {prefix}{name}: missing required key")
+    return cls(**kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# Cross-field validation
+
+
+def urdf_joint_limits(urdf_path: Path = URDF_PATH) -> list[tuple[float, float]]:
+    root = ET.parse(urdf_path).getroot()
+    limits = {}
+    for joint in root.iter("joint"):
+        lim = joint.find("limit")
+        if lim is not None:
+            limits[joint.get("name")] = (float(lim.get("lower")), float(lim.get("upper")))
+    return [limits[name] for name in JOINT_NAMES]
+
+
+def validate(cfg: Config, origins: dict | None = None, src: str = "<config>") -> None:
+    origins = origins or {}
+
+    def refuse(path: str, msg: str) -> typing.NoReturn:
+        raise ConfigError(f"{_source_of(origins, path, src)}: {path}: {msg}")
+
+    r, p, u, s = cfg.robot, cfg.policy, cfg.uad, cfg.safety
+    for name in ("home_joints_rad", "max_velocity_rad_s"):
+        if any(not math.isfinite(v) for v in getattr(r, name)):
+            refuse(f"robot.{name}", "values must be finite")
+
+    if len(r.joint_limits_rad) != 6:
+        refuse("robot.joint_limits_rad", f"needs 6 [lower, upper] pairs, got {len(r.joint_limits_rad)}")
+    for i, ((lo, hi), (ulo, uhi)) in enumerate(zip(r.joint_limits_rad, urdf_joint_limits())):
+        if not lo < hi:
+            refuse(f"robot.joint_limits_rad[{i}]", f"lower {lo} must be below upper {hi}")
+        if lo < ulo or hi > uhi:
+            refuse(
+                f"robot.joint_limits_rad[{i}]",
+                f"[{lo}, {hi}] is wider than the URDF's [{ulo}, {uhi}] for {JOINT_NAMES[i]} (unsafe)",
+            )
+    for i, (q, (lo, hi)) in enumerate(zip(r.home_joints_rad, r.joint_limits_rad)):
+        if not lo <= q <= hi:
+            refuse(f"robot.home_joints_rad[{i}]", f"{q} is outside the joint limits [{lo}, {hi}]")
+
+    min_t = MIN_SERVO_PERIOD_S[r.firmware]
+    if r.servo_period_s < min_t:
+        refuse(
+            "robot.servo_period_s",
+            f"{r.servo_period_s} s is below the smallest ServoJ t firmware {r.firmware} accepts ({min_t} s)",
+        )
+    if r.servo_period_s >= 1.0 / p.action_rate_hz:
+        refuse("robot.servo_period_s", f"{r.servo_period_s} s must be shorter than the action period 1/action_rate_hz")
+
+    lo_box, hi_box = s.workspace_box_m
+    if not all(a < b for a, b in zip(lo_box, hi_box)):
+        refuse(
+            "safety.workspace_box_m", f"min corner {list(lo_box)} must be below max corner {list(hi_box)} on every axis"
+        )
+
+    if p.executed_actions > p.chunk_size:
+        refuse("policy.executed_actions", f"S={p.executed_actions} cannot exceed the chunk size H={p.chunk_size}")
+    names = [c.name for c in cfg.cameras]
+    if len(set(names)) != len(names):
+        refuse("cameras", f"camera names must be unique, got {names}")
+    for key, cam in p.features.images.items():
+        if cam not in names:
+            refuse(f"policy.features.images.{key}", f"camera {cam!r} is not in cameras ({', '.join(names) or 'none'})")
+    _validate_layout(p, refuse)
+
+    if u.mode == "uad":
+        if u.urgent_steps >= u.num_steps:
+            refuse("uad.urgent_steps", f"K={u.urgent_steps} must be below N={u.num_steps} in uad mode")
+        if u.num_urgent != "auto":
+            if not 1 <= u.num_urgent < p.executed_actions:
+                refuse(
+                    "uad.num_urgent", f"U={u.num_urgent} must be in 1..S-1 = 1..{p.executed_actions - 1} in uad mode"
+                )
+    if u.ghost_correction:
+        if not u.reconcile:
+            refuse("uad.ghost_correction", "GAC needs ghost actions, which only exist with uad.reconcile: true")
+        if p.action_representation not in INCREMENTAL_REPRESENTATIONS:
+            refuse(
+                "uad.ghost_correction",
+                f"GAC applies only to incremental actions ({', '.join(INCREMENTAL_REPRESENTATIONS)}), "
+                f"not {p.action_representation}; chunk-relative actions use UAER + TR",
+            )
+
+
+def _validate_layout(p: PolicyConfig, refuse) -> None:
+    layout = p.features.action_layout
+    dim = p.features.action_dim
+    used: list[int] = []
+    for name in ("translation", "rotation", "joints", "gripper"):
+        idx = getattr(layout, name)
+        for i in idx:
+            if not 0 <= i < dim:
+                refuse(f"policy.features.action_layout.{name}", f"index {i} outside action_dim {dim}")
+        used += list(idx)
+    if len(set(used)) != len(used):
+        refuse("policy.features.action_layout", f"an index is used twice: {used}")
+    rep = p.action_representation
+    if rep.startswith("ee_"):
+        if len(layout.translation) != 3 or len(layout.rotation) != 3:
+            refuse("policy.features.action_layout", f"{rep} needs 3 translation and 3 rotation indices")
+    else:
+        if len(layout.joints) != 6:
+            refuse("policy.features.action_layout.joints", f"{rep} needs 6 joint indices")
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain YAML-able form of a config (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.name != "sources"}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def dump_yaml(cfg: Config) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)

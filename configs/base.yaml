@@ -1,0 +1,89 @@
+# nova-uad base config: every key the application reads, with its default.
+# Units are SI and named in the key (m, rad, s, Hz). Other configs `extends:` this file and
+# override only what differs. Validate with: nova-uad config validate FILE
+
+robot:
+  id: nova2                    # names the calibration overlay configs/calibration/<id>.yaml
+  address: 127.0.0.1           # controller IP (LAN1 default on a real Nova 2: 192.168.5.1)
+  firmware: v4.6               # v3 | v4 (before 4.6: ServoJ t >= 0.02 s) | v4.6 (t >= 0.004 s)
+  dashboard_port: 29999        # V4: every command, ServoJ included
+  feedback_port: 30004         # real-time feedback, one 1440-byte packet every 8 ms
+  motion_port: 30003           # V3 firmware only: motion commands
+  connect_timeout_s: 2.0       # TCP connect timeout
+  reply_timeout_s: 1.0         # longest wait for a dashboard reply
+  joint_limits_rad:            # [lower, upper] per joint; may be narrower than the URDF, never wider
+    - [-6.28, 6.28]
+    - [-3.14, 3.14]
+    - [-2.79, 2.79]
+    - [-6.28, 6.28]
+    - [-6.28, 6.28]
+    - [-6.28, 6.28]
+  max_velocity_rad_s: [1.57, 1.57, 1.57, 1.57, 1.57, 1.57]       # conservative: Dobot's are unverified
+  max_acceleration_rad_s2: [4.0, 4.0, 4.0, 4.0, 4.0, 4.0]
+  max_jerk_rad_s3: [40.0, 40.0, 40.0, 40.0, 40.0, 40.0]
+  servo_period_s: 0.008        # control-loop period, also the ServoJ t sent with every command
+  servoj_aheadtime: 50         # ServoJ aheadtime [20, 100], acts like a D gain
+  servoj_gain: 500             # ServoJ gain [200, 1000], acts like a P gain
+  home_joints_rad: [0.0, 0.0, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0]
+  tool_offset:                 # TCP relative to the flange (set by `calibrate tcp` later)
+    translation_m: [0.0, 0.0, 0.0]
+    rotation_axis_angle_rad: [0.0, 0.0, 0.0]
+  payload:                     # sent with EnableRobot(load, cx, cy, cz)
+    mass_kg: 0.0
+    center_of_mass_m: [0.0, 0.0, 0.0]
+
+cameras: []                    # list of {name, source, width, height, fps}; see sim.yaml / real.yaml
+
+gripper:
+  kind: none                   # can | tool_do | none
+  can_interface: virtual       # python-can interface: virtual (mock), socketcan, slcan
+  can_channel: nova-uad-gripper
+  can_bitrate: 1000000         # bit/s
+  node_id: 1                   # gripper's CAN node id
+  reply_timeout_s: 0.1         # a gripper that does not answer within this raises
+
+policy:
+  checkpoint_dir: models/tiny-pi05       # local directory of a saved PI05Policy (never downloaded)
+  tokenizer_dir: models/tiny-pi05/tokenizer
+  device: cpu                  # cpu | cuda | cuda:N
+  dtype: float32               # float32 | bfloat16
+  torch_threads: 0             # 0 leaves torch's default
+  chunk_size: 50               # H: actions per chunk
+  executed_actions: 10         # S: actions executed before replanning
+  action_rate_hz: 20           # 1 / T_act
+  action_representation: ee_chunk_relative  # ee_chunk_relative | joint_chunk_relative | joint_absolute | ee_absolute | ee_incremental
+  action_frame: base           # frame of ee_* pose changes: base | tool
+  chunk_reference: measured    # chunk-start pose: measured (QActual) | commanded
+  features:                    # must match the checkpoint's own config (checked at load)
+    images: {}                 # observation.images.<key>: camera name (sim.yaml / real.yaml set them)
+    state:                     # observation.state, in order
+      - {name: tool_position, size: 3, unit: m}
+      - {name: tool_rotation, size: 3, unit: axis_angle_rad}
+      - {name: gripper, size: 1, unit: fraction}
+    action_dim: 7
+    action_layout:             # indices into the action vector
+      translation: [0, 1, 2]
+      rotation: [3, 4, 5]      # axis-angle
+      joints: []
+      gripper: [6]
+
+uad:
+  mode: uad                    # uad | vanilla | n1 | rtc
+  num_steps: 10                # N: denoising steps of the tail (and of vanilla)
+  urgent_steps: 1              # K: denoising steps before the urgent actions are released
+  num_urgent: auto             # U: urgent actions per chunk, an integer in 1..S-1 or auto (tuned)
+  reconcile: true              # Trajectory Reconciliation
+  ghost_correction: false      # GAC: only for incremental actions (ee_incremental) with reconcile on
+
+safety:
+  workspace_box_m: [[-0.7, -0.7, 0.0], [0.7, 0.7, 1.0]]  # tool position box [[xmin,ymin,zmin],[xmax,ymax,zmax]]
+  joint_limit_margin_rad: 0.05 # commands stay this far inside the joint limits
+  max_tool_speed_m_s: 0.5
+  feedback_stale_s: 0.024      # no valid feedback packet for this long: controlled stop (3 periods)
+  inference_stall_s: 2.0       # a chunk not done in this long: controlled stop
+  camera_stale_s: 0.5          # a camera without a new frame for this long: controlled stop
+  max_queue_lag: 8             # ServoJ queue ids ahead of CurrentCommandId before stopping
+
+logging:
+  run_dir: runs                # episode records and Rerun recordings go under here
+  rerun: true                  # write one .rrd per episode
