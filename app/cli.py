@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
+from app.policy.loading import PolicyLoadError
 
 
 class UserError(Exception):
@@ -59,6 +61,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config_args(doc)
     doc.add_argument("--timeout-s", type=float, default=1.0, help="TCP connect timeout per port (default 1 s)")
+
+    tiny = sub.add_parser(
+        "make-tiny-policy",
+        help="write a tiny random pi0.5 checkpoint (for the mock and tests) to DIR",
+        description=(
+            "Builds a tiny, randomly initialised pi0.5 (time conditioning randomised, a small local tokenizer "
+            "in DIR/tokenizer, normalisation statistics for the config's feature mapping) and saves it the way "
+            "a real checkpoint is saved. Point policy.checkpoint_dir and policy.tokenizer_dir at it."
+        ),
+    )
+    tiny.add_argument("directory", help="output directory, e.g. models/tiny-pi05")
+    tiny.add_argument("--seed", type=int, default=0)
+    tiny.add_argument("--force", action="store_true", help="overwrite an existing checkpoint in DIR")
+    _add_config_args(tiny)
+
+    bench = sub.add_parser("bench", help="benchmarks that print figures (--json for machines)")
+    bench_sub = bench.add_subparsers(dest="bench", metavar="WHICH", required=True)
+    for name, text in (
+        ("inference", "T_VLM, T_D, time to urgent release and to full chunk: vanilla N, N=1, UAD K=1"),
+        ("fidelity", "relative L2 of urgent, tail and ghost actions against vanilla N, K x U, TR on and off"),
+    ):
+        b = bench_sub.add_parser(name, help=text, description=text)
+        _add_config_args(b)
+        b.add_argument("--checkpoint", help="checkpoint directory (default: a fresh tiny pi0.5)")
+        b.add_argument("--tokenizer", help="tokenizer directory for --checkpoint (default: policy.tokenizer_dir)")
+        b.add_argument(
+            "--full-size",
+            action="store_true",
+            help="full pi0.5 architecture, random weights, built on policy.device (for a GPU)",
+        )
+        b.add_argument("--json", action="store_true", help="print one JSON object")
+        if name == "inference":
+            b.add_argument("--repeats", type=int, default=20, help="timed chunks per mode (default 20)")
+            b.add_argument("--num-urgent", type=int, default=4, help="U for the UAD row (default 4)")
+        else:
+            b.add_argument("--seeds", type=int, default=3, help="observations and noises averaged (default 3)")
     return parser
 
 
@@ -83,9 +121,29 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
+    from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
+
+    cfg = load_config(args.config, args.overrides)
+    target = Path(args.directory)
+    if (target / "model.safetensors").exists() and not args.force:
+        raise UserError(f"{target}: already holds a checkpoint; pass --force to overwrite it")
+    make_tiny_policy(target, cfg, seed=args.seed)
+    print(f"wrote a tiny pi0.5 to {target} (tokenizer in {target / TOKENIZER_SUBDIR})")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from app.bench import main_bench
+
+    return main_bench(args, load_config(args.config, args.overrides))
+
+
 COMMANDS = {
     "config": cmd_config,
     "doctor": cmd_doctor,
+    "make-tiny-policy": cmd_make_tiny_policy,
+    "bench": cmd_bench,
 }
 
 
@@ -93,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (ConfigError, UserError) as exc:
+    except (ConfigError, UserError, PolicyLoadError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
