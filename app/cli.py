@@ -97,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
             b.add_argument("--num-urgent", type=int, default=4, help="U for the UAD row (default 4)")
         else:
             b.add_argument("--seeds", type=int, default=3, help="observations and noises averaged (default 3)")
+    control = bench_sub.add_parser(
+        "control",
+        help="IK, Ruckig update and a full control tick (action -> IK -> limits -> Ruckig -> command): median, p99",
+    )
+    _add_config_args(control)
+    control.add_argument("--ticks", type=int, default=5000, help="servo ticks timed (default 5000)")
+    control.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
 
@@ -134,9 +141,14 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from app.bench import main_bench
+    cfg = load_config(args.config, args.overrides)
+    if args.bench == "control":
+        from app.control.bench import main_control_bench
 
-    return main_bench(args, load_config(args.config, args.overrides))
+        return main_control_bench(args, cfg)
+    from app.policy.bench import main_bench
+
+    return main_bench(args, cfg)
 
 
 COMMANDS = {

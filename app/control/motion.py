@@ -1,0 +1,133 @@
+"""The control path of one servo cycle, and slow point-to-point moves.
+
+:class:`MotionController` wires action conversion (with IK), the Ruckig streamer and the safety
+check: ``push_action`` once per action period, ``tick`` once per servo period, whose return
+value is the next ServoJ command. :func:`move_to_joints` is the only set-up move of the
+application (home pose, calibration): the same streamer and checks at a fraction of the speed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from app.config import Config
+from app.control.actions import ActionConverter, JointTarget
+from app.control.kinematics import Nova2Kinematics
+from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
+from app.control.streamer import ServoStreamer
+
+# move_to_joints: a fraction of the configured velocity/acceleration/jerk limits.
+SETUP_SPEED_FRACTION = 0.25
+
+
+def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0) -> ServoStreamer:
+    r = cfg.robot
+    return ServoStreamer(
+        limits.lower_rad,
+        limits.upper_rad,
+        np.asarray(r.max_velocity_rad_s) * speed_fraction,
+        np.asarray(r.max_acceleration_rad_s2) * speed_fraction,
+        np.asarray(r.max_jerk_rad_s3) * speed_fraction,
+        r.servo_period_s,
+        1.0 / cfg.policy.action_rate_hz,
+    )
+
+
+class MotionController:
+    def __init__(self, cfg: Config, kinematics: Nova2Kinematics | None = None):
+        self.cfg = cfg
+        self.kinematics = kinematics or Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+        self.limits = SafetyLimits.from_config(cfg)
+        self.streamer = make_streamer(cfg, self.limits)
+        self.safety = SafetyChecker(self.limits, self.kinematics, cfg.robot.servo_period_s)
+        p = cfg.policy
+        self.converter = ActionConverter(
+            p.action_representation, p.features.action_layout, p.action_frame, self.kinematics
+        )
+        self._last_command: np.ndarray | None = None
+
+    def reset(self, q_measured: np.ndarray) -> None:
+        self.streamer.reset(q_measured)
+        self._last_command = np.asarray(q_measured, dtype=float).copy()
+
+    def start_chunk(self, q_reference: np.ndarray) -> None:
+        self.converter.start_chunk(q_reference)
+
+    def push_action(self, action: np.ndarray, following: np.ndarray | None = None) -> JointTarget:
+        """The action due now (and the next one, if already released) becomes the streamer's target."""
+        target = self.converter.convert(action)
+        ahead = self.converter.convert(following, commit=False).q if following is not None else None
+        self.streamer.set_target(target.q, ahead)
+        return target
+
+    def hold(self) -> None:
+        self.streamer.hold()
+
+    def tick(self) -> np.ndarray:
+        """The next joint command, safety-checked; raises SafetyViolation instead of returning a bad one."""
+        q = self.streamer.step()
+        self.safety.check(q, self._last_command)
+        self._last_command = q
+        return q
+
+
+def move_to_joints(
+    cfg: Config,
+    q_start: np.ndarray,
+    q_goal: np.ndarray,
+    send: Callable[[np.ndarray], None],
+    kinematics: Nova2Kinematics | None = None,
+    speed_fraction: float = SETUP_SPEED_FRACTION,
+    timeout_s: float = 60.0,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    tolerance_rad: float = 1e-4,
+) -> np.ndarray:
+    """Move slowly from ``q_start`` (measured) to ``q_goal``, sending one checked command per servo period.
+
+    The goal must lie inside the joint limits less the safety margin; it is refused, never clamped.
+    """
+    kinematics = kinematics or Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+    limits = SafetyLimits.from_config(cfg)
+    goal = np.asarray(q_goal, dtype=float)
+    if goal.shape != (6,) or not np.all(np.isfinite(goal)):
+        raise SafetyViolation(f"move_to_joints: goal must be 6 finite joint values, got {goal}")
+    if np.any(goal < limits.lower_rad) or np.any(goal > limits.upper_rad):
+        raise SafetyViolation(f"move_to_joints: goal {np.round(goal, 4).tolist()} is outside the joint limits")
+    period = cfg.robot.servo_period_s
+    streamer = make_streamer(cfg, limits, speed_fraction)
+    safety = SafetyChecker(limits, kinematics, period)
+    safety.check(goal, None)  # the goal's tool position must be inside the workspace box too
+    streamer.reset(q_start)
+    streamer.set_target(goal)
+    previous = np.asarray(q_start, dtype=float)
+    start = next_tick = clock()
+    while True:
+        q = streamer.step()
+        safety.check(q, previous)
+        send(q)
+        previous = q
+        if streamer.at_rest and np.max(np.abs(q - goal)) <= tolerance_rad:
+            return q
+        if clock() - start > timeout_s:
+            _brake(streamer, safety, previous, send)
+            raise SafetyViolation(f"move_to_joints: goal not reached within {timeout_s} s; stopped")
+        next_tick += period
+        delay = next_tick - clock()
+        if delay > 0:
+            sleep(delay)
+
+
+def _brake(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray, send, max_cycles: int = 2000) -> None:
+    """Decelerate to rest within the limits, still sending checked commands."""
+    streamer.hold()
+    for _ in range(max_cycles):
+        if streamer.at_rest:
+            return
+        q = streamer.step()
+        safety.check(q, previous)
+        send(q)
+        previous = q

@@ -1,0 +1,148 @@
+"""Servo-rate joint streaming on Ruckig: smooth, jerk-limited, never stop-and-go, never past a limit.
+
+A new action target arrives every action period T_act; the control loop calls :meth:`step`
+every servo period and sends what it returns (the ServoJ `t` equals the servo period). Each
+segment gets ``minimum_duration = T_act`` and a target velocity taken from the following
+action when it is already known, zero only when it is not, so a stream of targets is followed
+without stopping at each one. Without a next target the streamer brakes to rest (Ruckig's
+velocity interface: no overshoot, no turning back) and holds. The free Ruckig ignores position
+limits, so targets are clamped here and every planned trajectory's position extrema are
+checked before it is followed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from app.control.safety import SafetyViolation
+
+DOFS = 6
+VELOCITY_SCALES = (1.0, 0.6, 0.3, 0.0)
+PATH_TOLERANCE_RAD = 1e-4
+
+
+class ServoStreamer:
+    def __init__(
+        self,
+        lower_rad: np.ndarray,
+        upper_rad: np.ndarray,
+        max_velocity: np.ndarray,
+        max_acceleration: np.ndarray,
+        max_jerk: np.ndarray,
+        servo_period_s: float,
+        action_period_s: float,
+    ):
+        self.lower = np.asarray(lower_rad, dtype=float)
+        self.upper = np.asarray(upper_rad, dtype=float)
+        self.max_velocity = np.asarray(max_velocity, dtype=float)
+        self.servo_period_s = servo_period_s
+        self.action_period_s = action_period_s
+        self._otg = Ruckig(DOFS, servo_period_s)
+        self._inp = InputParameter(DOFS)
+        self._out = OutputParameter(DOFS)
+        self._inp.max_velocity = self.max_velocity
+        self._inp.max_acceleration = np.asarray(max_acceleration, dtype=float)
+        self._inp.max_jerk = np.asarray(max_jerk, dtype=float)
+        self.rejected_targets = 0
+        self._holding = True
+        self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.array(self._inp.current_position)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return np.array(self._inp.current_velocity)
+
+    @property
+    def at_rest(self) -> bool:
+        return (
+            self._holding
+            and np.all(np.abs(self.velocity) < 1e-9)
+            and np.all(np.abs(self._inp.current_acceleration) < 1e-9)
+        )
+
+    def reset(self, q: np.ndarray) -> None:
+        """Start from rest at ``q`` (the measured joint position)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (DOFS,) or not np.all(np.isfinite(q)):
+            raise SafetyViolation(f"cannot start streaming from {q}")
+        if np.any(q < self.lower) or np.any(q > self.upper):
+            raise SafetyViolation(f"start position {np.round(q, 4).tolist()} is outside the joint limits")
+        self._inp.current_position = q
+        self._inp.current_velocity = np.zeros(DOFS)
+        self._inp.current_acceleration = np.zeros(DOFS)
+        self._hold()
+
+    def _hold(self) -> None:
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.target_velocity = np.zeros(DOFS)
+        self._inp.target_acceleration = np.zeros(DOFS)
+        self._inp.minimum_duration = None
+        self._holding = True
+
+    def hold(self) -> None:
+        """No next action: decelerate within the limits and hold where the arm comes to rest."""
+        self._hold()
+
+    def set_target(self, target: np.ndarray, following: np.ndarray | None = None) -> bool:
+        """The action due now (and the one after it, if already released). False if refused (held)."""
+        target = np.asarray(target, dtype=float)
+        if target.shape != (DOFS,) or not np.all(np.isfinite(target)):
+            self.rejected_targets += 1
+            self._hold()
+            return False
+        clamped = np.clip(target, self.lower, self.upper)
+        velocity = np.zeros(DOFS)
+        if following is not None:
+            following = np.clip(np.asarray(following, dtype=float), self.lower, self.upper)
+            if following.shape == (DOFS,) and np.all(np.isfinite(following)):
+                velocity = np.clip((following - clamped) / self.action_period_s, -self.max_velocity, self.max_velocity)
+        at_limit = (clamped <= self.lower) | (clamped >= self.upper)
+        velocity[at_limit] = 0.0
+        inp = self._inp
+        inp.control_interface = ControlInterface.Position
+        inp.target_position = clamped
+        inp.target_velocity = velocity
+        inp.target_acceleration = np.zeros(DOFS)
+        inp.minimum_duration = self.action_period_s
+        self._holding = False
+        # An infeasible pass-through velocity makes Ruckig back up for a run-up or swing past the
+        # target; scale it down until the plan heads straight for the target.
+        start = np.asarray(inp.current_position)
+        low, high = np.minimum(start, clamped) - PATH_TOLERANCE_RAD, np.maximum(start, clamped) + PATH_TOLERANCE_RAD
+        for scale in VELOCITY_SCALES:
+            inp.target_velocity = velocity * scale
+            plan = self._plan()
+            if plan is not None and self._extrema_within(plan, self.lower, self.upper):
+                if scale == 0.0 or self._extrema_within(plan, low, high):
+                    return True
+        self._hold()
+        return True
+
+    def _plan(self) -> OutputParameter | None:
+        probe = OutputParameter(DOFS)
+        result = self._otg.update(self._inp, probe)
+        return probe if result in (Result.Working, Result.Finished) else None
+
+    @staticmethod
+    def _extrema_within(out: OutputParameter, low: np.ndarray, high: np.ndarray) -> bool:
+        tol = 1e-9
+        return all(
+            b.min >= low[j] - tol and b.max <= high[j] + tol for j, b in enumerate(out.trajectory.position_extrema)
+        )
+
+    def step(self) -> np.ndarray:
+        """Advance one servo period; returns the joint command to send now."""
+        result = self._otg.update(self._inp, self._out)
+        if result not in (Result.Working, Result.Finished):
+            raise SafetyViolation(f"trajectory generation failed ({result})")
+        if self._out.new_calculation and not self._extrema_within(self._out, self.lower, self.upper):
+            raise SafetyViolation("planned trajectory would leave the joint limits even when braking")
+        q = np.array(self._out.new_position)
+        self._out.pass_to_input(self._inp)
+        if result == Result.Finished and not self._holding:
+            self._hold()  # reached the target; without a new one, come to rest rather than turn back
+        return q

@@ -1,0 +1,105 @@
+"""Streamer properties: limits always held, smooth through a stream, holds end at rest."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.control.streamer import ServoStreamer
+
+LOWER = np.array([-6.23, -3.09, -2.74, -6.23, -6.23, -6.23])
+UPPER = -LOWER
+VMAX, AMAX, JMAX = np.full(6, 1.57), np.full(6, 4.0), np.full(6, 40.0)
+DT, T_ACT = 0.008, 0.05
+STEPS_PER_ACTION = round(T_ACT / DT)
+
+
+def make(q0=None):
+    s = ServoStreamer(LOWER, UPPER, VMAX, AMAX, JMAX, DT, T_ACT)
+    s.reset(np.zeros(6) if q0 is None else q0)
+    return s
+
+
+target = st.one_of(
+    st.none(),  # a missing action
+    st.lists(st.floats(-10, 10), min_size=6, max_size=6).map(np.array),  # random, out of range, huge jumps
+    st.just(np.full(6, np.nan)),
+    st.just(np.array([np.inf, 0, 0, 0, 0, 0])),
+)
+
+
+def check_limits(q: np.ndarray) -> None:
+    tol = 1e-6  # rounding of sampled positions
+    assert np.all(q >= LOWER - tol) and np.all(q <= UPPER + tol)
+    v = np.diff(q, axis=0) / DT
+    a = np.diff(q, n=2, axis=0) / DT**2
+    j = np.diff(q, n=3, axis=0) / DT**3
+    assert np.all(np.abs(v) <= VMAX * (1 + 1e-6) + 1e-6)
+    assert np.all(np.abs(a) <= AMAX * (1 + 1e-6) + 1e-4)
+    assert np.all(np.abs(j) <= JMAX * (1 + 1e-6) + 1e-2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(target, min_size=1, max_size=12))
+def test_any_target_sequence_stays_within_limits_and_hold_ends_at_rest(targets):
+    s = make()
+    commands = [s.position]
+    for i, t in enumerate(targets):
+        nxt = targets[i + 1] if i + 1 < len(targets) else None
+        if t is None:
+            s.hold()
+        else:
+            s.set_target(t, nxt)
+        for _ in range(STEPS_PER_ACTION):
+            commands.append(s.step())
+    s.hold()
+    for _ in range(400):  # 3.2 s: enough to brake from full speed
+        commands.append(s.step())
+    check_limits(np.array(commands))
+    assert s.at_rest
+
+
+def test_smooth_sine_stream_never_stops_between_targets():
+    s = make()
+    times = np.arange(0, 4.0, T_ACT)
+    wave = 0.2 * np.sin(2 * np.pi * 0.5 * times)[:, None] * np.ones(6)  # peak acceleration 2 rad/s^2, within limits
+    q0 = wave[0]
+    s.reset(q0)
+    speeds = []
+    commands = [s.position]
+    for i in range(len(times) - 1):
+        s.set_target(wave[i + 1], wave[i + 2] if i + 2 < len(times) else None)
+        for _ in range(STEPS_PER_ACTION):
+            commands.append(s.step())
+            speeds.append(np.abs(s.velocity[0]))
+    check_limits(np.array(commands))
+    speeds = np.array(speeds)
+    velocity = np.diff(np.array(commands)[:, 0]) / DT
+    # The joint reverses only at the sine's 4 turning points (t = 0.5, 1.5, 2.5, 3.5 s) ...
+    signs = np.sign(velocity[np.abs(velocity) > 1e-3])
+    assert np.count_nonzero(np.diff(signs)) == 4
+    # ... and away from them it keeps moving through every target (phase lag allowed).
+    t = np.arange(len(speeds)) * T_ACT / STEPS_PER_ACTION  # the sine's time: one action per segment
+    moving = (np.abs(np.cos(np.pi * t)) > 0.7) & (t > 0.5)  # after the start from rest
+    assert speeds[moving].min() > 0.3
+
+
+def test_missing_next_action_decelerates_without_turning_back():
+    s = make()
+    s.set_target(np.full(6, 0.02), np.full(6, 0.04))  # expects to keep going
+    for _ in range(STEPS_PER_ACTION):
+        s.step()
+    s.hold()  # the next action never comes
+    last = s.position
+    for _ in range(300):
+        q = s.step()
+        assert np.all(q >= last - 1e-12)  # monotone: no overshoot and return
+        last = q
+    assert s.at_rest
+
+
+def test_non_finite_targets_are_refused_and_counted():
+    s = make()
+    assert not s.set_target(np.full(6, np.nan))
+    assert s.rejected_targets == 1
+    for _ in range(10):
+        assert np.allclose(s.step(), 0.0)
