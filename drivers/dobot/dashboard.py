@@ -1,0 +1,93 @@
+"""Dashboard client (port 29999; on V3 firmware motion commands go to port 30003).
+
+One command in flight at a time: each call sends one command and reads its reply, so a
+``stop()`` never waits behind queued motion longer than one in-flight reply (ServoJ is
+answered at once with its queue id, not when the motion is done). A lost connection raises
+:class:`ConnectionLostError` and stays lost until :meth:`connect` is called again; nothing
+reconnects, and no motion resumes, by itself.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+from drivers.dobot import protocol as p
+
+
+class ConnectionLostError(ConnectionError):
+    """The controller connection dropped or never answered."""
+
+
+class ReplyTimeoutError(TimeoutError):
+    """The controller did not answer a command within the reply timeout."""
+
+
+class DashboardClient:
+    def __init__(self, host: str, port: int, connect_timeout_s: float = 2.0, reply_timeout_s: float = 1.0,
+                 name: str = "dashboard"):  # fmt: skip
+        self.host, self.port, self.name = host, port, name
+        self.connect_timeout_s, self.reply_timeout_s = connect_timeout_s, reply_timeout_s
+        self._sock: socket.socket | None = None
+        self._reader = p.ReplyReader()
+        self._pending: list[p.Reply] = []
+        self._lock = threading.Lock()
+        self.last_error: str | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def connect(self) -> None:
+        self.close()
+        try:
+            sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+        except OSError as exc:
+            raise ConnectionLostError(f"{self.name} {self.host}:{self.port}: cannot connect: {exc}") from None
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock, self._reader, self._pending = sock, p.ReplyReader(), []
+
+    def close(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+
+    def _lost(self, why: str) -> ConnectionLostError:
+        self.close()
+        self.last_error = f"{self.name} {self.host}:{self.port}: connection lost ({why})"
+        return ConnectionLostError(self.last_error)
+
+    def request(self, command: str, timeout_s: float | None = None) -> p.Reply:
+        """Send one command and return its reply; raises the protocol's error for a non-zero ErrorID."""
+        with self._lock:
+            if self._sock is None:
+                raise ConnectionLostError(self.last_error or f"{self.name}: not connected (call connect())")
+            try:
+                self._sock.sendall(command.encode("ascii"))
+            except OSError as exc:
+                raise self._lost(str(exc)) from None
+            reply = self._read_one(timeout_s or self.reply_timeout_s, command)
+        return reply.raise_for_error(command)
+
+    def _read_one(self, timeout_s: float, command: str) -> p.Reply:
+        deadline = time.monotonic() + timeout_s
+        while not self._pending:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                # The stream is no longer in step with our commands: treat it as lost.
+                self._lost("reply timeout")
+                raise ReplyTimeoutError(f"{self.name}: no reply to {command} within {timeout_s} s")
+            self._sock.settimeout(remaining)
+            try:
+                data = self._sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError as exc:
+                raise self._lost(str(exc)) from None
+            if not data:
+                raise self._lost("closed by the controller")
+            self._pending.extend(self._reader.feed(data))
+        return self._pending.pop(0)

@@ -1,0 +1,154 @@
+"""Real-time feedback client (port 30004): a thread that keeps the newest valid packet.
+
+Packets are framed by MessageSize and validated (MessageSize and TestValue); after a bad or
+truncated packet the stream is resynchronised on the next valid header. The state is stale
+when no valid packet arrived for ``stale_after_s``. All robot state the app uses comes from
+here, not from polling the dashboard. A lost connection is reported, never silently retried.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+
+from drivers.dobot import protocol as p
+
+_HEADER = struct.pack("<H", p.PACKET_SIZE)
+_TEST = struct.pack("<Q", p.TEST_VALUE)
+
+
+class FeedbackClient:
+    def __init__(self, host: str, port: int, stale_after_s: float = 0.024, connect_timeout_s: float = 2.0):
+        self.host, self.port = host, port
+        self.stale_after_s = stale_after_s
+        self.connect_timeout_s = connect_timeout_s
+        self._lock = threading.Lock()
+        self._latest: np.void | None = None
+        self._received_ns = 0
+        self.packets = 0
+        self.invalid_packets = 0
+        self.lost_reason: str | None = None
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._fresh = threading.Condition(self._lock)
+
+    def start(self) -> FeedbackClient:
+        self.stop()
+        try:
+            self._sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+        except OSError as exc:
+            raise ConnectionError(f"feedback {self.host}:{self.port}: cannot connect: {exc}") from None
+        self._stop.clear()
+        self.lost_reason = None
+        self._thread = threading.Thread(target=self._run, name="dobot-feedback", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._sock is not None:
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._sock.close()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+        self._sock = self._thread = None
+
+    def latest(self) -> tuple[np.void | None, int]:
+        """(newest valid packet, its receive time in monotonic ns)."""
+        with self._lock:
+            return self._latest, self._received_ns
+
+    def age_s(self) -> float:
+        with self._lock:
+            return float("inf") if self._latest is None else (time.monotonic_ns() - self._received_ns) / 1e9
+
+    @property
+    def stale(self) -> bool:
+        return self.age_s() > self.stale_after_s
+
+    @property
+    def connected(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def wait_for_packet(self, timeout_s: float) -> np.void:
+        """Block until a packet newer than the current one arrives."""
+        with self._fresh:
+            before = self.packets
+            if not self._fresh.wait_for(lambda: self.packets > before or self.lost_reason is not None, timeout_s):
+                raise TimeoutError(f"feedback {self.host}:{self.port}: no packet within {timeout_s} s")
+            if self.lost_reason and self.packets == before:
+                raise ConnectionError(self.lost_reason)
+            return self._latest
+
+    def _run(self) -> None:
+        buffer = bytearray()
+        sock = self._sock
+        sock.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                data = sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError as exc:
+                self._report_lost(str(exc))
+                return
+            if not data:
+                self._report_lost("closed by the controller")
+                return
+            buffer += data
+            self._consume(buffer)
+
+    def _consume(self, buffer: bytearray) -> None:
+        while len(buffer) >= p.PACKET_SIZE:
+            chunk = bytes(buffer[: p.PACKET_SIZE])
+            try:
+                record = p.parse_packet(chunk)
+                splice = self._embedded_header(chunk)
+                if splice:
+                    raise p.ProtocolError(f"truncated packet: the next one starts at byte {splice}")
+            except p.ProtocolError:
+                with self._lock:
+                    self.invalid_packets += 1
+                del buffer[: self._resync_offset(buffer)]
+                continue
+            del buffer[: p.PACKET_SIZE]
+            now = time.monotonic_ns()
+            with self._fresh:
+                self._latest, self._received_ns = record.copy(), now
+                self.packets += 1
+                self._fresh.notify_all()
+
+    @staticmethod
+    def _embedded_header(chunk: bytes) -> int:
+        """Where another packet's header starts inside this one (a truncated packet), else 0."""
+        i = chunk.find(_TEST, 49)
+        while i >= 0:
+            if chunk[i - 48 : i - 46] == _HEADER:
+                return i - 48
+            i = chunk.find(_TEST, i + 1)
+        return 0
+
+    @staticmethod
+    def _resync_offset(buffer: bytearray) -> int:
+        """Offset of the next plausible packet start after position 0 (or all but a header's worth)."""
+        start = 1
+        while True:
+            i = buffer.find(_HEADER, start)
+            if i < 0:
+                return max(1, len(buffer) - 1)
+            if len(buffer) < i + 56 or buffer[i + 48 : i + 56] == _TEST:
+                return i
+            start = i + 1
+
+    def _report_lost(self, why: str) -> None:
+        with self._fresh:
+            self.lost_reason = f"feedback {self.host}:{self.port}: connection lost ({why})"
+            self._fresh.notify_all()
