@@ -11,11 +11,8 @@ import sys
 from pathlib import Path
 
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
-from app.policy.loading import PolicyLoadError
-
-
-class UserError(Exception):
-    """A failure with a one-line message for the operator (bad input, missing file, ...)."""
+from app.errors import UserError
+from drivers.dobot.protocol import DobotError
 
 
 def _add_config_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
@@ -104,6 +101,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(control)
     control.add_argument("--ticks", type=int, default=5000, help="servo ticks timed (default 5000)")
     control.add_argument("--json", action="store_true", help="print one JSON object")
+    driver = bench_sub.add_parser(
+        "driver", help="feedback period p50/p99/max, packet parse time, ServoJ round trip (mock on loopback)"
+    )
+    driver.add_argument("--seconds", type=float, default=5.0, help="feedback timed for this long (default 5)")
+    driver.add_argument("--round-trips", type=int, default=500, help="ServoJ round trips timed (default 500)")
+    driver.add_argument("--json", action="store_true", help="print one JSON object")
+
+    from drivers.mock.standalone import add_arguments
+
+    mock = sub.add_parser(
+        "mock",
+        help="run the Dobot controller simulator standalone (dashboard + feedback ports) until Ctrl-C",
+        description=(
+            "Serves the Nova 2 dashboard and real-time feedback protocol so that `nova-uad doctor`, the driver and "
+            "Dobot's own client libraries can be pointed at it. Prints its ports, runs until Ctrl-C."
+        ),
+    )
+    add_arguments(mock)
     return parser
 
 
@@ -140,7 +155,17 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_mock(args: argparse.Namespace) -> int:
+    from drivers.mock.standalone import run
+
+    return run(args)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.bench == "driver":
+        from drivers.dobot.bench import main_driver_bench
+
+        return main_driver_bench(args)
     cfg = load_config(args.config, args.overrides)
     if args.bench == "control":
         from app.control.bench import main_control_bench
@@ -156,6 +181,7 @@ COMMANDS = {
     "doctor": cmd_doctor,
     "make-tiny-policy": cmd_make_tiny_policy,
     "bench": cmd_bench,
+    "mock": cmd_mock,
 }
 
 
@@ -163,9 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (ConfigError, UserError, PolicyLoadError) as exc:
+    except (ConfigError, UserError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except (ConnectionError, TimeoutError, DobotError) as exc:  # the robot, a camera or the mock refused
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

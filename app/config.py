@@ -107,6 +107,26 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class CanGripperProfile:
+    """The CAN frame layout of a gripper: ids, byte order and scaling (data, not code).
+
+    Command frame (id ``command_id + node_id``): byte 0 opcode (1 move, 2 status request),
+    bytes 1-2 position, byte 3 speed, byte 4 force. Status frame (id ``status_id + node_id``):
+    byte 0 flags (bit0 moving, bit1 object held, bit7 fault), bytes 1-2 position, byte 3 force.
+    """
+
+    name: str = "generic-can-gripper"
+    # The vendor document this layout was taken from, or why none could be checked.
+    source: str = "unverified: no vendor CAN document was available; check against your gripper's manual"
+    command_id: int = field(default=0x200, metadata=_check(0, 0x7FF))
+    status_id: int = field(default=0x180, metadata=_check(0, 0x7FF))
+    byte_order: Literal["little", "big"] = "little"
+    position_full_scale: int = field(default=1000, metadata=_check(1, 65535))  # raw value when fully open
+    speed_full_scale: int = field(default=100, metadata=_check(1, 255))
+    force_full_scale: int = field(default=100, metadata=_check(1, 255))
+
+
+@dataclass(frozen=True)
 class GripperConfig:
     kind: Literal["can", "tool_do", "none"] = "none"
     can_interface: str = "virtual"
@@ -114,6 +134,8 @@ class GripperConfig:
     can_bitrate: int = field(default=1_000_000, metadata=_check(10_000, 1_000_000))
     node_id: int = field(default=1, metadata=_check(0, 0x7F))
     reply_timeout_s: float = field(default=0.1, metadata=_check(0.0, 5.0, lo_open=True))
+    tool_do_index: int = field(default=1, metadata=_check(1, 2))  # kind tool_do: which tool output closes it
+    can_profile: CanGripperProfile = CanGripperProfile()
 
 
 @dataclass(frozen=True)

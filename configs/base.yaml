@@ -41,6 +41,16 @@ gripper:
   can_bitrate: 1000000         # bit/s
   node_id: 1                   # gripper's CAN node id
   reply_timeout_s: 0.1         # a gripper that does not answer within this raises
+  tool_do_index: 1             # kind tool_do: the tool digital output that closes the gripper
+  can_profile:                 # CAN frame layout (see app/config.py CanGripperProfile for the bytes)
+    name: generic-can-gripper
+    source: "unverified: no vendor CAN document was available; check against your gripper's manual"
+    command_id: 0x200          # command frames go to command_id + node_id
+    status_id: 0x180           # status frames come from status_id + node_id
+    byte_order: little
+    position_full_scale: 1000  # raw position when fully open
+    speed_full_scale: 100
+    force_full_scale: 100
 
 policy:
   checkpoint_dir: models/tiny-pi05       # local directory of a saved PI05Policy (never downloaded)

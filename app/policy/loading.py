@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from app.config import REPO_ROOT, PolicyConfig
+from app.errors import PolicyLoadError
 from app.policy.architecture import Architecture, custom_architecture
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
@@ -34,10 +35,6 @@ class _QuietLoadWarnings(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return "Vision embedding key might need handling" not in record.getMessage()
-
-
-class PolicyLoadError(RuntimeError):
-    """A checkpoint or tokenizer that cannot be used, with a one-line reason."""
 
 
 @dataclass
