@@ -108,6 +108,31 @@ def build_parser() -> argparse.ArgumentParser:
     driver.add_argument("--round-trips", type=int, default=500, help="ServoJ round trips timed (default 500)")
     driver.add_argument("--json", action="store_true", help="print one JSON object")
 
+    ep = sub.add_parser(
+        "episode",
+        help="run one episode of the policy on the configured robot (or, with --mock, on the simulated one)",
+        description=(
+            "Connects the arm, cameras and gripper, runs the policy for --seconds with the configured mode, stops "
+            "the arm in a controlled way and writes a Rerun recording and an episode record under --runs-dir."
+        ),
+    )
+    _add_config_args(ep)
+    ep.add_argument("--mode", choices=("uad", "vanilla", "n1", "rtc"), help="override uad.mode")
+    ep.add_argument("--seconds", type=float, default=5.0, help="episode length (default 5 s)")
+    ep.add_argument("--instruction", default="press the button", help="the language instruction")
+    ep.add_argument("--mock", action="store_true", help="start the mock controller, gripper and cameras (sim)")
+    ep.add_argument("--runs-dir", default=None, help="where recordings go (default: logging.run_dir)")
+    ep.add_argument(
+        "--sleeping-policy",
+        action="store_true",
+        help="a stand-in that sleeps T_VLM=130 ms and T_D=20 ms instead of running a network",
+    )
+
+    tune = sub.add_parser("tune-u", help="measure the smallest U that hides the tail (paper App. C); writes an overlay")
+    _add_config_args(tune)
+    tune.add_argument("--output", help="overlay file to write (default: configs/tuned/<robot.id>-u.yaml)")
+    tune.add_argument("--trials", type=int, default=5, help="chunks measured per U (default 5)")
+
     from drivers.mock.standalone import add_arguments
 
     mock = sub.add_parser(
@@ -155,6 +180,19 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_episode(args: argparse.Namespace) -> int:
+    from app.runtime.cli_commands import run_episode_command
+
+    overrides = list(args.overrides) + ([f"uad.mode={args.mode}"] if args.mode else [])
+    return run_episode_command(load_config(args.config, overrides), args)
+
+
+def cmd_tune_u(args: argparse.Namespace) -> int:
+    from app.runtime.cli_commands import run_tune_u_command
+
+    return run_tune_u_command(load_config(args.config, args.overrides), args)
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     from drivers.mock.standalone import run
 
@@ -182,6 +220,8 @@ COMMANDS = {
     "make-tiny-policy": cmd_make_tiny_policy,
     "bench": cmd_bench,
     "mock": cmd_mock,
+    "episode": cmd_episode,
+    "tune-u": cmd_tune_u,
 }
 
 

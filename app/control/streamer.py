@@ -58,7 +58,7 @@ class ServoStreamer:
 
     @property
     def at_rest(self) -> bool:
-        return (
+        return bool(
             self._holding
             and np.all(np.abs(self.velocity) < 1e-9)
             and np.all(np.abs(self._inp.current_acceleration) < 1e-9)

@@ -119,6 +119,12 @@ class ChunkHandle:
                 return len(self._all)
             return 0 if self._urgent is None else len(self._urgent)
 
+    def snapshot(self) -> tuple[np.ndarray | None, str | None]:
+        """(the actions available now, whole chunk or urgent only; or None) and the failure, if any."""
+        with self._cond:
+            error = None if self._error is None else f"chunk {self.chunk_id}: {self._error}"
+            return (self._all if self._all is not None else self._urgent), error
+
     @property
     def done(self) -> bool:
         with self._cond:

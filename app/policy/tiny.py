@@ -80,10 +80,12 @@ def tiny_stats(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
         state += [(centre, span)] * comp.size
     layout = cfg.policy.features.action_layout
     for i in range(cfg.policy.features.action_dim):
+        # Small spans: a random network's outputs reach a few times q01..q99, and the mock arm should
+        # wander around its start pose, not leap across the workspace.
         if i in layout.translation:
-            action.append((0.0, 0.05))  # chunk-relative metres
+            action.append((0.0, 0.005))  # chunk-relative metres
         elif i in layout.rotation:
-            action.append((0.0, 0.2))
+            action.append((0.0, 0.02))
         elif i in layout.gripper:
             action.append((0.5, 0.5))
         else:

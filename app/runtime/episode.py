@@ -1,0 +1,298 @@
+"""One episode: hardware up, threads started, chunks requested as the servo loop needs them.
+
+Threads (one owner each, ../shared/DESIGN.md): a capture thread per camera, the feedback client,
+the inference worker, the servo loop, the gripper and the Rerun logger; this module's
+``EpisodeRunner.run`` is the conductor. Receding horizon: after S executed actions the next
+observation (newest frames, the arm state at that moment, the instruction) starts the next
+chunk; in ``rtc`` mode the next inference starts while the current chunk still executes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from app.config import Config, dump_yaml
+from app.control.kinematics import Nova2Kinematics
+from app.control.motion import MotionController
+from app.logging.recorder import EpisodeRecorder
+from app.runtime.gripper_worker import GripperWorker
+from app.runtime.servo_loop import ServoLoop
+from app.runtime.timeline import ChunkTiming, compute_figures
+from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
+from drivers.dobot.arm import NovaArm
+
+MIN_FREE_DISK_BYTES = 512 * 1024**2
+_FIRST_EPISODE_OF_PROCESS = [True]
+
+
+@dataclass
+class EpisodeResult:
+    episode_id: str
+    mode: str
+    parameters: dict
+    started_at: str
+    duration_s: float
+    chunks: int
+    executed_actions: int
+    aal_ms: float
+    dbl_ms: float
+    wait_ms: float
+    hidden_ms: float
+    stop_reason: str
+    faulted: bool
+    stopped_at_rest: bool
+    warmup: bool
+    recording: str | None
+    servo_period_ms: dict
+    dropped_log_records: int
+    per_chunk: list = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+
+@dataclass
+class Hardware:
+    arm: NovaArm
+    kinematics: Nova2Kinematics
+    cameras: dict[str, CameraStream]
+    gripper: GripperWorker | None
+
+    def close(self) -> None:
+        for cam in self.cameras.values():
+            cam.stop()
+        if self.gripper is not None:
+            self.gripper.stop()
+            close = getattr(self.gripper.gripper, "close", None)
+            if close is not None:
+                close()
+        self.arm.close()
+
+
+def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
+    """Connect the arm (enabled with the payload), the cameras and the gripper, as the config says."""
+    from drivers.gripper.can_gripper import CanGripper, ToolDoGripper
+
+    arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
+    arm.connect()
+    kinematics = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+    state = arm.state()
+    if state.error or state.estop:
+        arm.close()
+        raise ConnectionError(f"robot not ready: mode {state.mode_name}{', E-stop active' if state.estop else ''}")
+    arm.enable(cfg.robot.payload.mass_kg, cfg.robot.payload.center_of_mass_m)
+    factory = synthetic_factory(arm, kinematics) if synthetic_factory else None
+    cameras = {}
+    for c in cfg.cameras:
+        cameras[c.name] = CameraStream(
+            c.name, open_camera(c.name, c.source, c.width, c.height, c.fps, factory), cfg.safety.camera_stale_s
+        ).start()
+    gripper = None
+    if cfg.gripper.kind == "can":
+        gripper = GripperWorker(CanGripper(cfg.gripper)).start()
+    elif cfg.gripper.kind == "tool_do":
+        gripper = GripperWorker(ToolDoGripper(arm, cfg.gripper.tool_do_index)).start()
+    return Hardware(arm, kinematics, cameras, gripper)
+
+
+def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict, np.ndarray, dict]:
+    """(LeRobot observation, the measured joints at this moment, the frames used) for one chunk."""
+    import torch
+
+    state = hw.arm.state()
+    q = state.q_rad
+    pose = hw.kinematics.fk(q)
+    parts = []
+    for comp in cfg.policy.features.state:
+        if comp.name == "joint_positions":
+            parts.append(q)
+        elif comp.name == "joint_velocities":
+            parts.append(state.qd_rad_s)
+        elif comp.name == "tool_position":
+            parts.append(pose.translation)
+        elif comp.name == "tool_rotation":
+            parts.append(pin.log3(pose.rotation))
+        elif comp.name == "gripper":
+            parts.append([hw.gripper.position if hw.gripper is not None else 0.0])
+    obs = {"observation.state": torch.tensor(np.concatenate(parts), dtype=torch.float32), "task": instruction}
+    frames = {}
+    for key, cam in cfg.policy.features.images.items():
+        frame, stamp = hw.cameras[cam].latest()
+        frames[cam] = (frame, stamp)
+        obs[f"observation.images.{key}"] = (
+            torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).float() / 255.0
+        )
+    return obs, q, frames
+
+
+class EpisodeRunner:
+    def __init__(self, cfg: Config, engine, hw: Hardware, instruction: str, run_dir: Path, parameters: dict):
+        self.cfg, self.engine, self.hw = cfg, engine, hw
+        self.instruction = instruction
+        self.run_dir = Path(run_dir)
+        self.parameters = parameters
+        self.stop_requested: str | None = None
+        self._last_offered: int | None = None
+
+    def request_stop(self, reason: str = "operator stop") -> None:
+        self.stop_requested = reason
+
+    def run(self, duration_s: float, episode_id: str | None = None, on_status=None) -> EpisodeResult:
+        cfg, hw = self.cfg, self.hw
+        episode_id = episode_id or uuid.uuid4().hex[:12]
+        started_at = datetime.now(UTC).isoformat(timespec="seconds")
+        start_ns = time.monotonic_ns()
+        recorder = None
+        if cfg.logging.rerun:
+            path = self.run_dir / f"episode-{episode_id}.rrd"
+            recorder = EpisodeRecorder(path, episode_id, [c.name for c in cfg.cameras], start_ns)
+            params = json.dumps(self.parameters, indent=2)
+            recorder.parameters(
+                f"# {cfg.uad.mode}\n```json\n{params}\n```\n\ninstruction: {self.instruction}\n\n"
+                f"```yaml\n{dump_yaml(cfg)}```"
+            )
+        motion = MotionController(cfg, hw.kinematics)
+        loop = ServoLoop(cfg, hw.arm, motion, hw.gripper, recorder).start()
+        timings: list[ChunkTiming] = []
+        inflight = None  # (handle, request_ns, executed count at request, q_ref)
+        last_latency_s = None
+        t_act = 1.0 / cfg.policy.action_rate_hz
+        deadline = time.monotonic() + duration_s
+        warmup = _FIRST_EPISODE_OF_PROCESS[0]
+        _FIRST_EPISODE_OF_PROCESS[0] = False
+        try:
+            while not loop.finished.is_set():
+                if self.stop_requested:
+                    loop.request_stop(self.stop_requested)
+                    break
+                if time.monotonic() >= deadline:
+                    loop.request_stop("time limit")
+                    break
+                if shutil.disk_usage(self.run_dir).free < MIN_FREE_DISK_BYTES:
+                    loop.request_stop("disk almost full", fault=True)
+                    break
+                if inflight is not None:
+                    handle, request_ns, executed_at_request, q_ref = inflight
+                    if handle.done:
+                        _, error = handle.snapshot()
+                        if error:
+                            loop.request_stop(f"inference failed: {error}", fault=True)
+                            break
+                        skip = 0
+                        if cfg.uad.mode == "rtc" and timings:
+                            skip = min(
+                                len(loop.executed) - executed_at_request,
+                                cfg.policy.chunk_size - cfg.policy.executed_actions,
+                            )
+                        self._record_release(recorder, handle)
+                        timings.append(self._timing(handle, request_ns))
+                        last_latency_s = (handle.times.tail_release_ns - request_ns) / 1e9
+                        if cfg.uad.mode == "rtc" and len(timings) > 1:
+                            loop.offer_chunk(handle, q_ref, request_ns, skip)
+                            self._last_offered = handle.chunk_id
+                        inflight = None
+                    elif (time.monotonic_ns() - request_ns) / 1e9 > cfg.safety.inference_stall_s:
+                        loop.request_stop(f"inference stalled: chunk {handle.chunk_id} not done after "
+                                          f"{cfg.safety.inference_stall_s} s", fault=True)  # fmt: skip
+                        break
+                if inflight is None and self._wants_chunk(loop, timings, last_latency_s, t_act):
+                    try:
+                        obs, q_ref, frames = build_observation(cfg, hw, self.instruction)
+                    except CameraStalled as exc:
+                        loop.request_stop(str(exc), fault=True)
+                        break
+                    request_ns = loop.need_since_ns if loop.need_chunk.is_set() else time.monotonic_ns()
+                    kwargs = {}
+                    if cfg.uad.mode == "rtc" and timings:
+                        left = loop.current_left_over()
+                        kwargs = {"inference_delay": math.ceil((last_latency_s or 0.0) / t_act),
+                                  "prev_chunk_left_over": _as_tensor(left)}  # fmt: skip
+                    handle = self.engine.start_chunk(obs, **kwargs)
+                    handle.times.start_ns = request_ns
+                    inflight = (handle, request_ns, len(loop.executed), q_ref)
+                    if cfg.uad.mode != "rtc" or not timings:
+                        loop.offer_chunk(handle, q_ref, request_ns)
+                        self._last_offered = handle.chunk_id
+                    if recorder is not None:
+                        for name, (frame, stamp) in frames.items():
+                            recorder.frame(name, frame, stamp)
+                if on_status is not None:
+                    on_status(len(timings), len(loop.executed))
+                time.sleep(0.002)
+        except KeyboardInterrupt:
+            loop.request_stop("operator stop (Ctrl-C)")
+        finally:
+            loop.request_stop("episode ended")
+            loop.join()
+        figures = compute_figures(loop.executed, timings, timings[0].request_ns if timings else start_ns,
+                                  loop.action_period_ns)  # fmt: skip
+        if recorder is not None:
+            for chunk, timing in zip(figures.chunks, timings):
+                recorder.latency(timing.tail_release_ns, chunk.aal_ms, chunk.dbl_ms, chunk.wait_ms)
+            recorder.event(time.monotonic_ns(), f"stop: {loop.stop_reason}", "WARN" if loop.faulted else "INFO")
+            recorder.close()
+        periods = np.diff(np.asarray(loop.tick_ns)) / 1e6 if len(loop.tick_ns) > 2 else np.zeros(1)
+        result = EpisodeResult(
+            episode_id=episode_id, mode=cfg.uad.mode, parameters=self.parameters, started_at=started_at,
+            duration_s=(time.monotonic_ns() - start_ns) / 1e9, chunks=len(timings),
+            executed_actions=len(loop.executed), aal_ms=figures.aal_ms, dbl_ms=figures.dbl_ms,
+            wait_ms=figures.wait_ms, hidden_ms=figures.hidden_ms, stop_reason=loop.stop_reason or "unknown",
+            faulted=loop.faulted, stopped_at_rest=loop.stopped_at_rest, warmup=warmup,
+            recording=str(recorder.path) if recorder else None,
+            servo_period_ms={"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
+                             "max": float(periods.max())},
+            dropped_log_records=recorder.dropped if recorder else 0,
+            per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
+        )  # fmt: skip
+        (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
+        return result
+
+    def _wants_chunk(self, loop: ServoLoop, timings, last_latency_s, t_act) -> bool:
+        current, left, _ = loop.progress()
+        consumed = self._last_offered is None or current == self._last_offered  # nothing offered is still waiting
+        if self.cfg.uad.mode != "rtc" or not timings:
+            return loop.need_chunk.is_set() and consumed
+        delay_actions = math.ceil((last_latency_s or 0.0) / t_act)
+        return consumed and left <= delay_actions + 1
+
+    @staticmethod
+    def _timing(handle, request_ns: int) -> ChunkTiming:
+        t = handle.times
+        return ChunkTiming(handle.chunk_id, request_ns, t.prefix_done_ns, t.urgent_release_ns, t.tail_release_ns,
+                           handle.num_urgent, list(t.step_done_ns))  # fmt: skip
+
+    @staticmethod
+    def _record_release(recorder, handle) -> None:
+        if recorder is None:
+            return
+        actions, _ = handle.snapshot()
+        u, t = handle.num_urgent, handle.times
+        if u:
+            recorder.actions(t.urgent_release_ns, "urgent", actions[:u], 0)
+        recorder.actions(t.tail_release_ns, "tail", actions[u:], u)
+        if handle.ghost is not None:
+            recorder.actions(t.tail_release_ns, "ghost", handle.ghost, 0)
+
+
+def _as_tensor(actions):
+    if actions is None:
+        return None
+    import torch
+
+    return actions if isinstance(actions, torch.Tensor) else torch.as_tensor(np.asarray(actions), dtype=torch.float32)
+
+
+def write_config(run_dir: Path, cfg: Config) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(dump_yaml(cfg))

@@ -1,0 +1,54 @@
+"""The gripper's own thread: the newest target in a slot, the newest status out; never blocks control."""
+
+from __future__ import annotations
+
+import threading
+
+from drivers.gripper.can_gripper import GripperFault, GripperTimeout
+
+MIN_CHANGE = 0.02  # fraction of the stroke worth a new command
+STATUS_EVERY_S = 0.1
+
+
+class GripperWorker:
+    def __init__(self, gripper, initial_position: float = 1.0):
+        self.gripper = gripper
+        self.position = initial_position
+        self.error: str | None = None
+        self._target: float | None = None
+        self._sent: float | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="gripper")
+
+    def start(self) -> GripperWorker:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=2)
+
+    def set_target(self, fraction_open: float) -> None:
+        self._target = min(max(fraction_open, 0.0), 1.0)
+        self._wake.set()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(STATUS_EVERY_S)
+            self._wake.clear()
+            try:
+                target = self._target
+                if target is not None and (self._sent is None or abs(target - self._sent) >= MIN_CHANGE):
+                    status = self.gripper.move(target)
+                    self._sent = target
+                elif hasattr(self.gripper, "status"):
+                    status = self.gripper.status()
+                else:
+                    continue
+                if status is not None:
+                    self.position = status.position
+            except (GripperTimeout, GripperFault, OSError, ConnectionError) as exc:
+                self.error = f"gripper: {exc}"
+                return

@@ -1,0 +1,224 @@
+"""The servo-rate control thread: executes released actions, holds when none is ready, stops safely.
+
+Every servo period it checks the watchdogs (feedback, robot error / collision / E-stop, the
+chunk's inference, the gripper, the recorder's disk), starts the next action when one is due
+and available (otherwise the streamer decelerates and holds), and sends the streamer's next
+command as ServoJ. Any fault, the time limit or the operator's stop ends in a controlled stop:
+decelerate within the limits while still streaming, then ``Stop()``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.config import Config
+from app.control.kinematics import IKError
+from app.control.motion import MotionController
+from app.control.safety import SafetyViolation
+from app.runtime.timeline import ExecutedAction
+from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
+from drivers.dobot.dashboard import ConnectionLostError, ReplyTimeoutError
+from drivers.dobot.protocol import DobotError
+
+BRAKE_TIMEOUT_S = 3.0
+JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
+
+
+class Fault(RuntimeError):
+    """A reason to stop the episode."""
+
+
+@dataclass
+class ActiveChunk:
+    handle: object  # ChunkHandle
+    q_reference: np.ndarray
+    request_ns: int
+    index: int  # next action to execute
+    end: int  # one past the last action to execute
+
+
+class ServoLoop:
+    def __init__(self, cfg: Config, arm: NovaArm, motion: MotionController, gripper=None, recorder=None):
+        self.cfg, self.arm, self.motion = cfg, arm, motion
+        self.gripper, self.recorder = gripper, recorder
+        self.period_s = cfg.robot.servo_period_s
+        self.action_period_ns = int(round(1e9 / cfg.policy.action_rate_hz))
+        self.executed_per_chunk = cfg.policy.executed_actions
+        self.layout = cfg.policy.features.action_layout
+        self._lock = threading.Lock()
+        self._current: ActiveChunk | None = None
+        self._next: ActiveChunk | None = None
+        self.need_chunk = threading.Event()
+        self.need_since_ns = 0
+        self.executed: list[ExecutedAction] = []
+        self.tick_ns: list[int] = []
+        self.stop_reason: str | None = None
+        self.faulted = False
+        self.stopped_at_rest = False
+        self._stop_request: tuple[str, bool] | None = None
+        self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
+        self.finished = threading.Event()
+        self.last_command: np.ndarray | None = None
+
+    # ---------------------------------------------------------------- other threads' side
+    def start(self) -> ServoLoop:
+        self._thread.start()
+        return self
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    def request_stop(self, reason: str, fault: bool = False) -> None:
+        with self._lock:
+            if self._stop_request is None:
+                self._stop_request = (reason, fault)
+
+    def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
+        """The next chunk; ``skip`` leading actions are stale (RTC: executed while it was computed)."""
+        chunk = ActiveChunk(
+            handle, np.asarray(q_reference, dtype=float), request_ns, skip, skip + self.executed_per_chunk
+        )
+        with self._lock:
+            self._next = chunk
+
+    def progress(self) -> tuple[int | None, int, int]:
+        """(current chunk id, actions left in it, actions executed in the episode)."""
+        with self._lock:
+            c = self._current
+            left = 0 if c is None else max(0, c.end - c.index)
+            return (None if c is None else c.handle.chunk_id), left, len(self.executed)
+
+    def current_left_over(self):
+        """The current chunk's model-space actions not yet executed (RTC's prev_chunk_left_over)."""
+        with self._lock:
+            c = self._current
+            if c is None or c.handle.model_actions is None:
+                return None
+            return c.handle.model_actions[c.index :]
+
+    # ---------------------------------------------------------------- the loop
+    def _check_watchdogs(self):
+        state = self.arm.state()  # raises on stale or lost feedback
+        if state.estop:
+            raise Fault("emergency stop active on the controller")
+        if state.collision:
+            raise Fault("collision detected by the controller")
+        if state.error:
+            raise Fault(f"robot error (mode {state.mode_name})")
+        if self.gripper is not None and self.gripper.error:
+            raise Fault(self.gripper.error)
+        if self.recorder is not None and self.recorder.error:
+            raise Fault(f"disk: {self.recorder.error}")
+        return state
+
+    def _next_action(self, now_ns: int) -> bool:
+        """Start the next action if one is due and available; False if the arm has to wait."""
+        with self._lock:
+            if self._next is not None and (self._current is None or self.cfg.uad.mode == "rtc"
+                                           or self._current.index >= self._current.end):  # fmt: skip
+                self._current, self._next = self._next, None
+                self.motion.start_chunk(self._current.q_reference)
+                self.need_chunk.clear()
+            chunk = self._current
+        if chunk is None or chunk.index >= chunk.end:
+            if not self.need_chunk.is_set():
+                self.need_since_ns = now_ns
+                self.need_chunk.set()
+            return False
+        actions, error = chunk.handle.snapshot()
+        if error:
+            raise Fault(f"inference failed: {error}")
+        if actions is None or len(actions) <= chunk.index:
+            return False
+        i = chunk.index
+        following = actions[i + 1] if i + 1 < min(len(actions), chunk.end) else None
+        self.motion.push_action(actions[i], following)
+        if self.gripper is not None and self.layout.gripper:
+            self.gripper.set_target(float(actions[i][self.layout.gripper[0]]))
+        urgent = i < chunk.handle.num_urgent
+        times = chunk.handle.times
+        available = times.urgent_release_ns if urgent else times.tail_release_ns
+        self.executed.append(ExecutedAction(chunk.handle.chunk_id, i, available, "urgent" if urgent else "tail"))
+        if self.recorder is not None:
+            self.recorder.executed(now_ns, actions[i], "urgent" if urgent else "tail")
+        with self._lock:
+            chunk.index += 1
+        return True
+
+    def _send(self, q: np.ndarray) -> None:
+        r = self.cfg.robot
+        self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
+        self.last_command = q
+
+    def _run(self) -> None:
+        try:
+            state = self.arm.state()
+            self.motion.reset(state.q_rad)
+            self.last_command = state.q_rad.copy()
+            next_action_ns = 0
+            waited = True  # the first action starts whenever it is available
+            next_tick = time.monotonic()
+            ticks = 0
+            while True:
+                now_ns = time.monotonic_ns()
+                self.tick_ns.append(now_ns)
+                with self._lock:
+                    request = self._stop_request
+                if request is not None:
+                    self.stop_reason, self.faulted = request
+                    break
+                state = self._check_watchdogs()
+                if now_ns >= next_action_ns:
+                    if self._next_action(now_ns):
+                        # Keep the action clock on its own grid: ticks only approximate T_act, and rounding
+                        # up to the next tick every action would slow execution down.
+                        next_action_ns = (now_ns if waited else next_action_ns) + self.action_period_ns
+                        waited = False
+                    else:
+                        waited = True
+                        self.motion.hold()
+                q = self.motion.tick()
+                self._send(q)
+                ticks += 1
+                if self.recorder is not None and ticks % JOINT_LOG_EVERY == 0:
+                    self.recorder.joints(now_ns, state.q_rad, q)
+                next_tick += self.period_s
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                else:
+                    next_tick = time.monotonic()
+        except (Fault, StaleFeedbackError, ConnectionError, ReplyTimeoutError, DobotError, QueueLagError, IKError,
+                SafetyViolation) as exc:  # fmt: skip
+            self.stop_reason, self.faulted = f"{type(exc).__name__}: {exc}", True
+        except Exception as exc:  # a bug: still stop the arm, and say what happened
+            self.stop_reason, self.faulted = f"internal error {type(exc).__name__}: {exc}", True
+        finally:
+            self._controlled_stop()
+            self.finished.set()
+
+    def _controlled_stop(self) -> None:
+        """Decelerate within the limits while streaming, then Stop(); best effort when links are down."""
+        self.motion.hold()
+        deadline = time.monotonic() + BRAKE_TIMEOUT_S
+        sending = self.arm.dashboard.connected
+        next_tick = time.monotonic()
+        while sending and time.monotonic() < deadline and not self.motion.streamer.at_rest:
+            try:
+                self._send(self.motion.tick())
+            except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
+                sending = False
+                break
+            next_tick += self.period_s
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        self.stopped_at_rest = self.motion.streamer.at_rest
+        try:
+            self.arm.stop()
+        except (ConnectionError, ReplyTimeoutError, DobotError, OSError) as exc:
+            self.stop_reason = f"{self.stop_reason}; Stop() not delivered: {exc}"

@@ -1,0 +1,178 @@
+"""Putting an episode together: the engine (with U resolved), the simulated world, the result."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from app.config import Config
+from app.errors import UserError
+from app.policy.engine import EngineSettings, InferenceEngine
+from app.runtime.timeline import ChunkTiming
+from app.runtime.tune_u import (
+    NoUrgentCountQualifies,
+    TuneResult,
+    cache_key,
+    checkpoint_identity,
+    load_cached,
+    store_cached,
+    tune_u,
+)
+
+
+def _synthetic_observation(cfg: Config, seed: int = 0) -> dict:
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    cams = {c.name: c for c in cfg.cameras}
+    obs = {
+        f"observation.images.{key}": torch.rand(3, cams[cam].height, cams[cam].width, generator=g)
+        for key, cam in cfg.policy.features.images.items()
+    }
+    obs["observation.state"] = torch.zeros(sum(c.size for c in cfg.policy.features.state))
+    obs["task"] = "tune"
+    return obs
+
+
+def tune_num_urgent(cfg: Config, loaded, trials: int = 5) -> TuneResult:
+    """Measure tail blocking for U = 1..S-1 with the real engine on this device (no arm motion)."""
+    obs = _synthetic_observation(cfg)
+
+    def sample(u: int) -> ChunkTiming:
+        c = dataclasses.replace(cfg, uad=dataclasses.replace(cfg.uad, mode="uad", num_urgent=u))
+        engine = _engines.setdefault(
+            u, InferenceEngine(loaded, EngineSettings.from_config(c), cfg.policy.features.action_layout)
+        )
+        handle = engine.start_chunk(obs)
+        handle.wait_all(timeout=60)
+        t = handle.times
+        return ChunkTiming(handle.chunk_id, t.start_ns, t.prefix_done_ns, t.urgent_release_ns, t.tail_release_ns, u)
+
+    _engines: dict[int, InferenceEngine] = {}
+    try:
+        return tune_u(sample, cfg.policy.executed_actions, 1.0 / cfg.policy.action_rate_hz, trials)
+    finally:
+        for engine in _engines.values():
+            engine.close()
+
+
+def tune_key(cfg: Config, remote: bool = False) -> str:
+    from app.policy.loading import resolve
+
+    p, u = cfg.policy, cfg.uad
+    return cache_key(checkpoint_identity(resolve(p.checkpoint_dir)), p.device, p.dtype, u.num_steps, u.urgent_steps,
+                     p.executed_actions, 1.0 / p.action_rate_hz, remote)  # fmt: skip
+
+
+def resolve_num_urgent(cfg: Config, loaded, log=print) -> int:
+    """U from the config, the tuning cache, or a tuning run now; refuses when none qualifies."""
+    if cfg.uad.num_urgent != "auto":
+        return int(cfg.uad.num_urgent)
+    key = tune_key(cfg)
+    cached = load_cached(key)
+    if cached is not None:
+        log(f"uad.num_urgent: auto -> U={cached} (cached tuning for this checkpoint, device and timing)")
+        return cached
+    log("uad.num_urgent: auto -> tuning U now (nova-uad tune-u does this ahead of time) ...")
+    try:
+        result = tune_num_urgent(cfg, loaded)
+    except NoUrgentCountQualifies as exc:
+        raise UserError(str(exc)) from None
+    store_cached(key, result)
+    blocking = result.blocking_ms[result.num_urgent]
+    log(f"uad.num_urgent: auto -> U={result.num_urgent} (mean tail blocking {blocking:.3f} ms)")
+    return result.num_urgent
+
+
+def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None = None, log=print):
+    """(engine, parameters) for the config's mode; ``sleeping=(t_vlm_s, t_d_s)`` uses the sleeping stand-in."""
+    from app.runtime.sleeping_engine import SleepingEngine
+
+    u = cfg.uad
+    num_urgent = None
+    if u.mode == "uad":
+        if sleeping is not None and u.num_urgent == "auto":
+            t_vlm, t_d = (int(v * 1e9) for v in sleeping)
+
+            def sample(n_u: int) -> ChunkTiming:  # the sleeping model's timing is known exactly
+                return ChunkTiming(0, 0, t_vlm, t_vlm + u.urgent_steps * t_d, t_vlm + u.num_steps * t_d, n_u)
+
+            num_urgent = tune_u(sample, cfg.policy.executed_actions, 1.0 / cfg.policy.action_rate_hz, 1).num_urgent
+        elif sleeping is None:
+            num_urgent = resolve_num_urgent(cfg, loaded, log)
+        else:
+            num_urgent = int(u.num_urgent)
+    settings = EngineSettings.from_config(cfg, num_urgent)
+    parameters = {
+        "mode": u.mode, "num_steps": settings.schedule.num_steps, "urgent_steps": settings.schedule.urgent_steps,
+        "num_urgent": 0 if settings.schedule.is_vanilla else settings.schedule.num_urgent,
+        "reconcile": settings.schedule.reconcile, "ghost_correction": settings.ghost_correction,
+        "chunk_size": cfg.policy.chunk_size, "executed_actions": cfg.policy.executed_actions,
+        "action_rate_hz": cfg.policy.action_rate_hz, "policy": "sleeping" if sleeping else cfg.policy.checkpoint_dir,
+    }  # fmt: skip
+    if sleeping is not None:
+        return SleepingEngine(cfg, settings, *sleeping), parameters
+    return InferenceEngine(loaded, settings, cfg.policy.features.action_layout), parameters
+
+
+class SimWorld:
+    """The mock controller (child process), the virtual-CAN gripper and synthetic cameras."""
+
+    def __init__(self, cfg: Config):
+        from drivers.mock.controller import MockSettings
+        from drivers.mock.process import MockProcess
+
+        self.cfg = cfg
+        self.mock = MockProcess(MockSettings(firmware=cfg.robot.firmware,
+                                             initial_joints_rad=tuple(cfg.robot.home_joints_rad)))  # fmt: skip
+        self.gripper = None
+
+    def __enter__(self) -> SimWorld:
+        self.mock.start()
+        g = self.cfg.gripper
+        if g.kind == "can" and g.can_interface == "virtual":
+            from drivers.mock.gripper import MockCanGripper
+
+            self.gripper = MockCanGripper(g).start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.gripper is not None:
+            self.gripper.stop()
+        self.mock.stop()
+
+    def config(self) -> Config:
+        robot = dataclasses.replace(self.cfg.robot, address="127.0.0.1", dashboard_port=self.mock.dashboard_port,
+                                    feedback_port=self.mock.feedback_port,
+                                    motion_port=self.mock.motion_port or self.cfg.robot.motion_port)  # fmt: skip
+        return dataclasses.replace(self.cfg, robot=robot)
+
+    @staticmethod
+    def synthetic_factory(arm, kinematics):
+        from drivers.mock.cameras import SyntheticCamera, SyntheticCameraConfig
+
+        last = {"q": arm.state().q_rad}
+
+        def joints():
+            try:
+                last["q"] = arm.state().q_rad
+            except (RuntimeError, ConnectionError):
+                pass  # the watchdogs report stale feedback; the camera keeps its last view
+            return last["q"]
+
+        def make(name: str, width: int, height: int, fps: int):
+            view = "wrist" if name == "wrist" else "front"
+            return SyntheticCamera(SyntheticCameraConfig(fps=fps, width=width, height=height, view=view), joints,
+                                   kinematics)  # fmt: skip
+
+        return make
+
+
+def summarize(result, out=print) -> None:
+    out(f"episode {result.episode_id} ({result.mode}, {result.parameters.get('num_urgent', 0)} urgent): "
+        f"{result.chunks} chunks, {result.executed_actions} actions in {result.duration_s:.1f} s")  # fmt: skip
+    out(f"  AAL {result.aal_ms:.2f} ms   DBL {result.dbl_ms:.2f} ms per chunk   waits {result.wait_ms:.1f} ms")
+    out(f"  servo period p50 {result.servo_period_ms['p50']:.2f} ms  p99 {result.servo_period_ms['p99']:.2f} ms  "
+        f"max {result.servo_period_ms['max']:.2f} ms")  # fmt: skip
+    out(f"  stop: {result.stop_reason} ({'at rest' if result.stopped_at_rest else 'NOT at rest'})")
+    if result.recording:
+        out(f"  recording: {result.recording}  (open with: rerun {result.recording})")

@@ -1,0 +1,89 @@
+"""AAL/DBL accounting with scripted availability times (ms on a fake clock)."""
+
+import pytest
+
+from app.runtime.timeline import ChunkTiming, ExecutedAction, analytic_aal_ms, compute_figures
+from app.runtime.tune_u import NoUrgentCountQualifies, tune_u
+
+MS = 1_000_000
+T_ACT = 50 * MS
+S = 10
+
+
+def script(t_vlm, t_d, n, k, u, chunks=1):
+    """A vanilla (u=0) or UAD episode where inference starts exactly when the actions are due."""
+    executed, timings, due = [], [], 0
+    for c in range(chunks):
+        start = due
+        prefix = start + t_vlm
+        urgent = prefix + (k if u else n) * t_d
+        tail = prefix + n * t_d
+        timings.append(ChunkTiming(c, start, prefix, urgent, tail, u))
+        for i in range(S):
+            avail = urgent if i < u else tail
+            executed.append(ExecutedAction(c, i, avail, "urgent" if i < u else "tail"))
+            due = max(due, avail) + T_ACT
+    return executed, timings
+
+
+def test_vanilla_aal_and_dbl_exact():
+    executed, chunks = script(130 * MS, 20 * MS, 10, 10, 0, chunks=3)
+    fig = compute_figures(executed, chunks, 0, T_ACT)
+    assert fig.aal_ms == pytest.approx((130 + 200) / 10)
+    assert all(c.dbl_ms == pytest.approx(200) for c in fig.chunks)
+    assert all(c.hidden_ms == pytest.approx(0) for c in fig.chunks)
+    assert fig.aal_ms == pytest.approx(analytic_aal_ms(130, 20, 10, 10, 0, 10, 50))
+
+
+def test_uad_tail_hidden_exact():
+    executed, chunks = script(130 * MS, 20 * MS, 10, 1, 4, chunks=2)  # 180 ms tail < 4 * 50 ms
+    fig = compute_figures(executed, chunks, 0, T_ACT)
+    assert fig.aal_ms == pytest.approx((130 + 20) / 10)
+    assert fig.chunks[0].dbl_ms == pytest.approx(20)
+    assert fig.chunks[0].hidden_ms == pytest.approx(180)
+    assert fig.aal_ms == pytest.approx(analytic_aal_ms(130, 20, 10, 1, 4, 10, 50))
+
+
+def test_uad_tail_outlasting_the_urgent_actions():
+    executed, chunks = script(130 * MS, 20 * MS, 10, 1, 2, chunks=2)  # 180 ms tail > 2 * 50 ms
+    fig = compute_figures(executed, chunks, 0, T_ACT)
+    assert fig.aal_ms == pytest.approx((130 + 20 + 80) / 10)
+    assert fig.chunks[1].dbl_ms == pytest.approx(20 + 80)
+    assert fig.chunks[1].hidden_ms == pytest.approx(100)
+    assert fig.chunks[1].t_vlm_ms == pytest.approx(130)
+    assert fig.aal_ms == pytest.approx(analytic_aal_ms(130, 20, 10, 1, 2, 10, 50))
+
+
+def test_computation_done_ahead_costs_nothing():
+    executed = [ExecutedAction(0, i, 0, "tail") for i in range(S)]
+    chunk = ChunkTiming(0, -500 * MS, -400 * MS, -100 * MS, -100 * MS, 0)
+    fig = compute_figures(executed, [chunk], 0, T_ACT)
+    assert fig.aal_ms == 0 and fig.chunks[0].dbl_ms == 0 and fig.chunks[0].hidden_ms == pytest.approx(300)
+
+
+class FakeModel:
+    """An expert step of t_d on an injected clock: the timings the formula predicts."""
+
+    def __init__(self, t_vlm_ms, t_d_ms, n, k):
+        self.t_vlm, self.t_d, self.n, self.k = t_vlm_ms * MS, t_d_ms * MS, n, k
+        self.clock = 0
+
+    def sample(self, u):
+        start = self.clock
+        prefix = start + self.t_vlm
+        timing = ChunkTiming(0, start, prefix, prefix + self.k * self.t_d, prefix + self.n * self.t_d, u)
+        self.clock = timing.tail_release_ns + MS
+        return timing
+
+
+def test_tune_u_picks_the_u_the_formula_predicts():
+    # (N-K) T_D = 180 ms of tail: U = 1..3 (50..150 ms) cannot hide it, U = 4 (200 ms) can.
+    assert tune_u(FakeModel(130, 20, 10, 1).sample, S, 0.05).num_urgent == 4
+    assert tune_u(FakeModel(130, 5, 10, 1).sample, S, 0.05).num_urgent == 1
+    result = tune_u(FakeModel(130, 20, 10, 2).sample, S, 0.05)  # 160 ms: U = 4 (200 ms)
+    assert result.num_urgent == 4 and result.blocking_ms[3] == pytest.approx(10)
+
+
+def test_tune_u_refuses_when_no_u_qualifies():
+    with pytest.raises(NoUrgentCountQualifies, match="set one with --set uad.num_urgent"):
+        tune_u(FakeModel(130, 80, 10, 1).sample, S, 0.05)
