@@ -22,9 +22,7 @@ TINY := models/tiny-pi05
 run: $(STAMP)
 	$(BIN)/nova-uad config validate configs/sim.yaml
 	@[ -f $(TINY)/model.safetensors ] || $(BIN)/nova-uad make-tiny-policy $(TINY)
-	$(BIN)/nova-uad bench inference --config configs/sim.yaml --checkpoint $(TINY) --tokenizer $(TINY)/tokenizer --repeats 5
-	@echo "make run: validated configs/sim.yaml and timed vanilla and UAD chunks of the tiny pi0.5 in $(TINY) on the CPU."
-	@echo "          (The episode runtime on the mock arm is not built yet; this is the part of the main job that exists.)"
+	$(BIN)/nova-uad episode --config configs/sim.yaml --mock --mode uad --seconds 5
 
 test: $(STAMP)
 	$(BIN)/ruff check .

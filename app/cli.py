@@ -101,6 +101,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(control)
     control.add_argument("--ticks", type=int, default=5000, help="servo ticks timed (default 5000)")
     control.add_argument("--json", action="store_true", help="print one JSON object")
+    latency = bench_sub.add_parser(
+        "latency",
+        help="AAL, DBL, speedup and servo period for vanilla N, N=1, RTC and UAD through the runtime on the mock",
+    )
+    _add_config_args(latency)
+    latency.add_argument("--seconds", type=float, default=8.0, help="episode length per mode (default 8 s)")
+    latency.add_argument(
+        "--policy",
+        default="sleeping",
+        help="sleeping (default: T_VLM 130 ms, T_D 20 ms), tiny, or checkpoint (policy.checkpoint_dir)",
+    )
+    latency.add_argument("--json", action="store_true", help="print one JSON object")
     driver = bench_sub.add_parser(
         "driver", help="feedback period p50/p99/max, packet parse time, ServoJ round trip (mock on loopback)"
     )
@@ -205,6 +217,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         return main_driver_bench(args)
     cfg = load_config(args.config, args.overrides)
+    if args.bench == "latency":
+        from app.runtime.bench import main_latency_bench
+
+        return main_latency_bench(args, cfg)
     if args.bench == "control":
         from app.control.bench import main_control_bench
 

@@ -30,7 +30,7 @@ from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop
 from app.runtime.timeline import ChunkTiming, compute_figures
 from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
-from drivers.dobot.arm import NovaArm
+from drivers.dobot.arm import NovaArm, StaleFeedbackError
 
 MIN_FREE_DISK_BYTES = 512 * 1024**2
 _FIRST_EPISODE_OF_PROCESS = [True]
@@ -207,10 +207,12 @@ class EpisodeRunner:
                                           f"{cfg.safety.inference_stall_s} s", fault=True)  # fmt: skip
                         break
                 if inflight is None and self._wants_chunk(loop, timings, last_latency_s, t_act):
+                    if loop.need_chunk.is_set():  # observe at the moment the chunk is due, not before
+                        _sleep_until_ns(loop.need_since_ns)
                     try:
                         obs, q_ref, frames = build_observation(cfg, hw, self.instruction)
-                    except CameraStalled as exc:
-                        loop.request_stop(str(exc), fault=True)
+                    except (CameraStalled, StaleFeedbackError, ConnectionError) as exc:
+                        loop.request_stop(f"observation: {exc}", fault=True)
                         break
                     request_ns = loop.need_since_ns if loop.need_chunk.is_set() else time.monotonic_ns()
                     kwargs = {}
@@ -232,6 +234,8 @@ class EpisodeRunner:
                 time.sleep(0.002)
         except KeyboardInterrupt:
             loop.request_stop("operator stop (Ctrl-C)")
+        except Exception as exc:  # a bug in the conductor: the arm still stops and the record says why
+            loop.request_stop(f"internal error {type(exc).__name__}: {exc}", fault=True)
         finally:
             loop.request_stop("episode ended")
             loop.join()
@@ -283,6 +287,12 @@ class EpisodeRunner:
         recorder.actions(t.tail_release_ns, "tail", actions[u:], u)
         if handle.ghost is not None:
             recorder.actions(t.tail_release_ns, "ghost", handle.ghost, 0)
+
+
+def _sleep_until_ns(t_ns: int) -> None:
+    delay = (t_ns - time.monotonic_ns()) / 1e9
+    if delay > 0:
+        time.sleep(delay)
 
 
 def _as_tensor(actions):

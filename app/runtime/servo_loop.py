@@ -22,7 +22,7 @@ from app.control.safety import SafetyViolation
 from app.runtime.timeline import ExecutedAction
 from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, ReplyTimeoutError
-from drivers.dobot.protocol import DobotError
+from drivers.dobot.protocol import DobotError, EmergencyStopError, RobotAlarmError
 
 BRAKE_TIMEOUT_S = 3.0
 JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
@@ -149,6 +149,15 @@ class ServoLoop:
             chunk.index += 1
         return True
 
+    def _announce_need(self, due_ns: int) -> None:
+        """After a chunk's last action starts, say when the next chunk is due, so that its observation is
+        taken at that moment rather than up to a servo tick later."""
+        with self._lock:
+            exhausted = self._current is not None and self._current.index >= self._current.end and self._next is None
+        if exhausted and not self.need_chunk.is_set():
+            self.need_since_ns = due_ns
+            self.need_chunk.set()
+
     def _send(self, q: np.ndarray) -> None:
         r = self.cfg.robot
         self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
@@ -178,6 +187,7 @@ class ServoLoop:
                         # up to the next tick every action would slow execution down.
                         next_action_ns = (now_ns if waited else next_action_ns) + self.action_period_ns
                         waited = False
+                        self._announce_need(next_action_ns)
                     else:
                         waited = True
                         self.motion.hold()
@@ -192,6 +202,8 @@ class ServoLoop:
                     time.sleep(delay)
                 else:
                     next_tick = time.monotonic()
+        except (RobotAlarmError, EmergencyStopError) as exc:
+            self.stop_reason, self.faulted = f"{self._controller_state_reason()}ServoJ refused: {exc}", True
         except (Fault, StaleFeedbackError, ConnectionError, ReplyTimeoutError, DobotError, QueueLagError, IKError,
                 SafetyViolation) as exc:  # fmt: skip
             self.stop_reason, self.faulted = f"{type(exc).__name__}: {exc}", True
@@ -200,6 +212,27 @@ class ServoLoop:
         finally:
             self._controlled_stop()
             self.finished.set()
+
+    def _await_fresh_feedback(self) -> None:
+        """Give the feedback one more packet to show why the controller refused (it lags the reply)."""
+        try:
+            self.arm.feedback.wait_for_packet(0.05)
+        except (TimeoutError, ConnectionError):
+            pass
+
+    def _controller_state_reason(self) -> str:
+        self._await_fresh_feedback()
+        try:
+            state = self.arm.state()
+        except (StaleFeedbackError, ConnectionError):
+            return ""
+        if state.estop:
+            return "emergency stop active on the controller; "
+        if state.collision:
+            return "collision detected by the controller; "
+        if state.error:
+            return f"robot error (mode {state.mode_name}); "
+        return ""
 
     def _controlled_stop(self) -> None:
         """Decelerate within the limits while streaming, then Stop(); best effort when links are down."""

@@ -45,6 +45,7 @@ class ChunkFigures:
     wait_ms: float
     hidden_ms: float
     t_vlm_ms: float
+    t_d_ms: float  # mean expert step (0 when the steps were not timed, e.g. RTC)
     actions: int
 
 
@@ -89,6 +90,9 @@ def compute_figures(
                 wait_ms=total_wait / 1e6,
                 hidden_ms=max(0, denoise - blocked) / 1e6,
                 t_vlm_ms=(chunk.prefix_done_ns - chunk.request_ns) / 1e6,
+                t_d_ms=(chunk.step_done_ns[-1] - chunk.prefix_done_ns) / len(chunk.step_done_ns) / 1e6
+                if chunk.step_done_ns
+                else 0.0,
                 actions=len(mine),
             )
         )

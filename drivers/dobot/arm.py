@@ -145,8 +145,11 @@ class NovaArm:
         minimum = MIN_SERVO_PERIOD_S[self.robot.firmware]
         if t_s < minimum:
             raise ValueError(f"ServoJ t={t_s} s is below firmware {self.robot.firmware}'s minimum {minimum} s")
+        # Judge the lag only on fresh feedback: with the stream stalled, CurrentCommandId stops moving and
+        # the staleness watchdog, not a phantom lag, has to report it.
+        fresh = self.feedback.age_s() < self.max_queue_lag * t_s
         lag = self.queue_lag()
-        if lag > self.max_queue_lag:
+        if fresh and lag > self.max_queue_lag:
             raise QueueLagError(f"motion queue {lag} commands behind (limit {self.max_queue_lag})")
         reply = self.motion.request(p.servo_j(q_rad, t_s, aheadtime, gain, self.robot.firmware))
         self.last_queue_id = int(reply.values[0]) if reply.values else self.last_queue_id

@@ -146,6 +146,17 @@ class MockController:
     def motion_port(self) -> int:
         return self._servers["motion"].getsockname()[1] if "motion" in self._servers else 0
 
+    def snapshot(self, commands: int = 50) -> dict:
+        """What the tests look at: mode, joints, speed and the last commands received."""
+        with self._lock:
+            return {
+                "mode": self.mode,
+                "q": self.q.tolist(),
+                "speed_rad_s": float(np.abs(self.qd).max()),
+                "queue": len(self.queue),
+                "commands": list(self.commands_received[-commands:]),
+            }
+
     # ---------------------------------------------------------------- fault injection
     def drop_dashboard(self) -> None:
         """Close the dashboard (and V3 motion) connection."""
@@ -258,6 +269,7 @@ class MockController:
         if not self.settings.tcp_mode:
             return p.NOT_TCP_MODE_TEXT
         self.commands_received.append(command)
+        del self.commands_received[:-1000]  # bounded: a long stream keeps only the recent history
         try:
             name, args, kwargs = p.parse_command(command)
         except p.ProtocolError:

@@ -1,0 +1,215 @@
+"""End-to-end episodes on the mock (controller in a child process) through sockets and threads."""
+
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.config import CONFIG_DIR, load_config
+from app.runtime import episode as episode_module
+from app.runtime.episode import EpisodeRunner, connect_hardware
+from app.runtime.session import SimWorld, build_engine
+from app.runtime.sleeping_engine import SleepingEngine
+
+FAST = (0.03, 0.005)  # T_VLM, T_D of the sleeping stand-in: quick episodes
+RERUN = str(__import__("pathlib").Path(__import__("sys").executable).parent / "rerun")
+
+
+def sim_cfg(**sets):
+    overrides = [
+        "safety.inference_stall_s=1.0",
+        "safety.camera_stale_s=1.0",
+        "safety.feedback_stale_s=0.3",
+        "uad.num_urgent=2",
+        *[f"{k}={v}" for k, v in sets.items()],
+    ]
+    return load_config(CONFIG_DIR / "sim.yaml", overrides)
+
+
+def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engine=None, world_hook=None):
+    with SimWorld(cfg) as world:
+        if world_hook:
+            world_hook(world)
+        run_cfg = world.config()
+        if engine is None:
+            engine, params = build_engine(run_cfg, None, FAST)
+        else:
+            params = {"mode": run_cfg.uad.mode}
+        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
+        runner = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params)
+        if fault is not None:
+            timer = threading.Timer(fault_after_s, fault, args=(world, hw, runner))
+            timer.start()
+        try:
+            result = runner.run(seconds)
+        finally:
+            engine.close()
+            hw.close()
+        snapshot = world.mock.call("snapshot", 200)
+    return result, snapshot
+
+
+def assert_stopped(result, snapshot, reason_part, at_rest=True):
+    assert reason_part.lower() in result.stop_reason.lower(), result.stop_reason
+    assert result.faulted
+    if at_rest:
+        assert result.stopped_at_rest
+        assert "Stop()" in snapshot["commands"]
+        assert snapshot["speed_rad_s"] < 1e-6
+
+
+def verify_recording(path):
+    proc = subprocess.run([RERUN, "rrd", "verify", path], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("mode", ["uad", "vanilla", "n1", "rtc"])
+def test_episode_in_each_mode_ends_at_rest_with_a_readable_recording(tmp_path, mode):
+    result, snapshot = run_episode(tmp_path, sim_cfg(**{"uad.mode": mode}), seconds=2.0)
+    assert result.stop_reason == "time limit" and not result.faulted and result.stopped_at_rest
+    assert result.chunks >= 2 and result.executed_actions >= 10
+    assert snapshot["speed_rad_s"] < 1e-6 and "Stop()" in snapshot["commands"]
+    assert any(c.startswith("ServoJ(") for c in snapshot["commands"])
+    assert result.aal_ms > 0 and result.dbl_ms > 0
+    verify_recording(result.recording)
+    assert (tmp_path / f"episode-{result.episode_id}.json").exists()
+
+
+def test_uad_with_the_tiny_network(tmp_path):
+    from app.policy.loading import load_policy
+    from app.policy.tiny import make_tiny_policy
+
+    ckpt = make_tiny_policy(tmp_path / "tiny", load_config(CONFIG_DIR / "sim.yaml"))
+    cfg = sim_cfg(**{"policy.checkpoint_dir": str(ckpt), "policy.tokenizer_dir": str(ckpt / "tokenizer")})
+    loaded = load_policy(cfg.policy)
+    with SimWorld(cfg) as world:
+        run_cfg = world.config()
+        engine, params = build_engine(run_cfg, loaded)
+        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
+        try:
+            result = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params).run(2.0)
+        finally:
+            engine.close()
+            hw.close()
+    assert result.stop_reason == "time limit" and result.stopped_at_rest and result.chunks >= 2
+    verify_recording(result.recording)
+
+
+MOCK_FAULTS = {
+    "stale feedback": (lambda w, hw, r: w.mock.call("stall_feedback", True), "no valid feedback for"),
+    "robot error": (lambda w, hw, r: w.mock.call("enter_error", 22), "robot error"),
+    "collision": (lambda w, hw, r: w.mock.call("enter_collision"), "collision"),
+    "e-stop": (lambda w, hw, r: w.mock.call("press_estop", True), "emergency stop"),
+    "queue full": (lambda w, hw, r: w.mock.call("set_queue_full", True), "QueueFullError"),
+    "queue lag": (lambda w, hw, r: w.mock.call("set_queue_lag", True), "queue"),
+    "camera stalled": (lambda w, hw, r: setattr(hw.cameras["front"].camera, "stalled", True), "camera front"),
+    "gripper silent": (lambda w, hw, r: setattr(w.gripper, "silent", True), "gripper"),
+    "operator stop": (lambda w, hw, r: r.request_stop("operator stop (Ctrl-C)"), "operator"),
+}
+
+
+@pytest.mark.parametrize("name", list(MOCK_FAULTS))
+def test_each_watchdog_fires_and_stops_the_arm(tmp_path, name):
+    fault, reason = MOCK_FAULTS[name]
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0, fault=fault)
+    if name == "operator stop":
+        assert "operator" in result.stop_reason and result.stopped_at_rest and "Stop()" in snapshot["commands"]
+        return
+    # the robot refuses commands in these states, so the stop can only be delivered as far as it accepts
+    at_rest = name not in ("robot error", "collision", "e-stop", "queue full", "queue lag")
+    assert_stopped(result, snapshot, reason, at_rest=at_rest)
+    assert result.duration_s < 5.0
+    verify_recording(result.recording)
+
+
+def test_dropped_dashboard_is_reported_and_never_reconnected(tmp_path):
+    result, snapshot = run_episode(
+        tmp_path, sim_cfg(), seconds=6.0, fault=lambda w, hw, r: w.mock.call("drop_dashboard")
+    )
+    assert "connection lost" in result.stop_reason and result.faulted and result.duration_s < 5.0
+    assert "Stop() not delivered" in result.stop_reason
+
+
+class FailingEngine(SleepingEngine):
+    """Fails (or stalls) from its third chunk on."""
+
+    def __init__(self, cfg, settings, stall=False):
+        super().__init__(cfg, settings, *FAST)
+        self.stall = stall
+
+    def _chunk(self, chunk_id):
+        if chunk_id >= 2:
+            if self.stall:
+                time.sleep(30)
+            raise RuntimeError("CUDA error: an illegal memory access")
+        return super()._chunk(chunk_id)
+
+    def _run(self):
+        while (handle := self._jobs.get()) is not None:
+            try:
+                handle.times.prefix_done_ns = time.monotonic_ns()
+                chunk = self._chunk(handle.chunk_id)
+                handle.times.urgent_release_ns = handle.times.tail_release_ns = time.monotonic_ns()
+                handle.model_actions = chunk
+                handle._release_all(chunk)
+            except RuntimeError as exc:
+                handle._fail(exc)
+
+
+@pytest.mark.parametrize("stall", [False, True])
+def test_failing_or_stalled_inference_stops_the_arm(tmp_path, stall):
+    from app.policy.engine import EngineSettings
+
+    cfg = sim_cfg(**{"uad.mode": "vanilla"})
+    engine = FailingEngine(cfg, EngineSettings.from_config(cfg), stall=stall)
+    result, snapshot = run_episode(tmp_path, cfg, seconds=6.0, engine=engine)
+    assert_stopped(result, snapshot, "stalled" if stall else "illegal memory access")
+
+
+def test_ik_failure_and_safety_violation_stop_the_arm(tmp_path, monkeypatch):
+    huge = lambda self, chunk_id: np.tile([1.5, 0, 0, 0, 0, 0, 0.5], (self.cfg.policy.chunk_size, 1))  # noqa: E731
+    monkeypatch.setattr(SleepingEngine, "_chunk", huge)
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=4.0)
+    assert_stopped(result, snapshot, "IKError")
+
+    monkeypatch.undo()
+    kin = __import__("app.control.kinematics", fromlist=["Nova2Kinematics"]).Nova2Kinematics()
+    home = kin.fk(np.array(load_config(CONFIG_DIR / "sim.yaml").robot.home_joints_rad)).translation
+    box = [
+        [float(v) for v in home - 0.004],
+        [float(v) for v in home + 0.004],
+    ]  # SleepingEngine moves 1 mm per action: leaves it soon
+    result, snapshot = run_episode(tmp_path, sim_cfg(**{"safety.workspace_box_m": str(box)}), seconds=4.0)
+    assert_stopped(result, snapshot, "workspace box", at_rest=False)
+
+
+def test_full_disk_stops_the_episode(tmp_path, monkeypatch):
+    real = episode_module.shutil.disk_usage
+    calls = {"n": 0}
+
+    def disk_usage(path):  # the disk fills up after a while
+        calls["n"] += 1
+        usage = real(path)
+        return usage if calls["n"] < 200 else type(usage)(usage.total, usage.total - 1, 1)
+
+    monkeypatch.setattr(episode_module.shutil, "disk_usage", disk_usage)
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0)
+    assert_stopped(result, snapshot, "disk")
+
+
+def test_recording_readable_after_a_crash_of_the_episode_loop(tmp_path, monkeypatch):
+    real = episode_module.build_observation
+    calls = {"n": 0}
+
+    def crashing(*args):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise ZeroDivisionError("a bug in the conductor")
+        return real(*args)
+
+    monkeypatch.setattr(episode_module, "build_observation", crashing)
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0)
+    assert_stopped(result, snapshot, "internal error ZeroDivisionError")
+    verify_recording(result.recording)
