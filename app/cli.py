@@ -145,6 +145,40 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--output", help="overlay file to write (default: configs/tuned/<robot.id>-u.yaml)")
     tune.add_argument("--trials", type=int, default=5, help="chunks measured per U (default 5)")
 
+    run = sub.add_parser(
+        "run",
+        help="run episodes of a task: reset prompt, home pose, episode, success label; records under --runs-dir",
+        description=(
+            "Pre-flight checks, then per episode: the task's reset instructions, a slow move to the home pose, the "
+            "episode (until its time limit, or e + Enter / Ctrl-C for a controlled stop) and a success prompt. Each "
+            "episode is recorded at once in RUN/episodes.jsonl; the last line names the run directory."
+        ),
+    )
+    run.add_argument("--task", help="task name (nova-uad tasks lists them)")
+    run.add_argument("--episodes", type=int, default=20, help="finished episodes wanted; discards do not count")
+    run.add_argument("--mode", choices=("uad", "vanilla", "n1", "rtc"), help="override uad.mode")
+    _add_config_args(run)
+    run.add_argument("--runs-dir", help="folder runs are written under (default: logging.run_dir, runs/)")
+    run.add_argument("--resume", metavar="RUN", help="continue the run in this directory where it stopped")
+    run.add_argument("--non-interactive", action="store_true", help="ask nothing; leave labels empty for later")
+    run.add_argument("--mock", action="store_true", help="on the mock (controller, gripper, cameras) instead")
+    run.add_argument("--time-limit-s", type=float, help="override the task's episode time limit")
+    run.add_argument("--sleeping-policy", action="store_true", help=argparse.SUPPRESS)
+
+    sub.add_parser("tasks", help="list the tasks with their instructions")
+
+    label = sub.add_parser("label", help="set or correct an episode's label")
+    label.add_argument("run", help="run directory")
+    label.add_argument("episode", type=int, help="episode index")
+    label.add_argument("label", choices=("success", "failure", "discard"))
+    label.add_argument("--note", help="replace the episode's note")
+
+    report = sub.add_parser("report", help="success rate (Wilson CI) and AAL/DBL (bootstrap CI) per task and mode")
+    report.add_argument("runs", nargs="+", help="run directories")
+    report.add_argument("--reference", default="vanilla", help="mode speedups and success changes compare with")
+    report.add_argument("--out", help="folder for report.md and report.csv (default: the first run's)")
+    report.add_argument("--plot", metavar="FILE.png", help="draw success rate against AAL per mode")
+
     from drivers.mock.standalone import add_arguments
 
     mock = sub.add_parser(
@@ -205,6 +239,58 @@ def cmd_tune_u(args: argparse.Namespace) -> int:
     return run_tune_u_command(load_config(args.config, args.overrides), args)
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from app.runtime.operator import run_task_command
+
+    if not args.task and not args.resume:
+        raise UserError("run needs --task NAME (or --resume RUN); nova-uad tasks lists the tasks")
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    return run_task_command(args)
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from tasks import all_tasks
+
+    for task in all_tasks().values():
+        mark = "" if task.instruction_verified else "  (instruction unverified)"
+        print(f"{task.name:<8} {task.time_limit_s:>4.0f} s  {task.instruction!r}{mark}")
+        if task.description:
+            print(f"{'':<8}          {task.description}")
+    return 0
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from app.logging.records import RunDir
+
+    record = RunDir.open(args.run).set_label(args.episode, args.label, args.note)
+    print(
+        f"episode {record['index']} of {args.run}: {record['label']}"
+        + (f" ({record['note']})" if record.get("note") else "")
+    )
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from app.logging.records import RunDir
+    from app.logging.report import as_csv, as_markdown, as_table, build_report, plot
+
+    runs = [RunDir.open(r) for r in args.runs]
+    rows = build_report(runs, args.reference)
+    if not rows:
+        raise UserError("no episodes in these runs")
+    print(as_table(rows))
+    out = Path(args.out) if args.out else runs[0].path
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.md").write_text(as_markdown(rows, args.reference))
+    (out / "report.csv").write_text(as_csv(rows))
+    print(f"wrote {out / 'report.md'} and {out / 'report.csv'}")
+    if args.plot:
+        plot(rows, Path(args.plot))
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     from drivers.mock.standalone import run
 
@@ -238,6 +324,10 @@ COMMANDS = {
     "mock": cmd_mock,
     "episode": cmd_episode,
     "tune-u": cmd_tune_u,
+    "run": cmd_run,
+    "tasks": cmd_tasks,
+    "label": cmd_label,
+    "report": cmd_report,
 }
 
 

@@ -1,0 +1,104 @@
+"""Operator tasks: one small YAML file each in this folder (``nova-uad tasks`` lists them).
+
+Keys: ``instruction`` (the exact prompt the checkpoint was finetuned with), ``instruction_verified``
+(false until someone checked it against the finetuning data; on the real arm an unverified
+instruction must be confirmed by the operator), ``time_limit_s``, ``home_joints_rad`` (optional;
+else the robot's from calibration), ``reset`` and ``success`` (what the operator reads),
+``checkpoint_dir`` / ``tokenizer_dir`` (optional, the task's own finetuned checkpoint) and
+``overrides`` (config keys, as with ``--set``; an ``policy.action_rate_hz`` override changes the
+tuned U's cache key, so U is tuned again for it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from app.errors import UserError
+
+TASK_DIR = Path(__file__).resolve().parent
+KEYS = {"instruction", "instruction_verified", "time_limit_s", "home_joints_rad", "reset", "success",
+        "checkpoint_dir", "tokenizer_dir", "overrides", "description"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    instruction: str
+    instruction_verified: bool
+    time_limit_s: float
+    reset: str
+    success: str
+    description: str = ""
+    home_joints_rad: tuple[float, ...] | None = None
+    checkpoint_dir: str | None = None
+    tokenizer_dir: str | None = None
+    overrides: dict = field(default_factory=dict)
+
+    def config_overrides(self) -> list[str]:
+        """The task's settings as --set strings, applied after the operator's config."""
+        sets = [f"{k}={json.dumps(v)}" for k, v in self.overrides.items()]  # JSON is YAML: typed values
+        if self.checkpoint_dir:
+            sets.append(f"policy.checkpoint_dir={self.checkpoint_dir}")
+        if self.tokenizer_dir:
+            sets.append(f"policy.tokenizer_dir={self.tokenizer_dir}")
+        return sets
+
+
+def _fail(path: Path, key: str, msg: str):
+    raise UserError(f"{path}: {key}: {msg}")
+
+
+def load_task(path: Path) -> Task:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise UserError(f"{path}: YAML syntax error: {getattr(exc, 'problem', exc)}") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: a task file is a mapping of keys")
+    for key in data:
+        if key not in KEYS:
+            _fail(path, key, f"unknown key; allowed: {', '.join(sorted(KEYS))}")
+    for key in ("instruction", "reset", "success"):
+        if not isinstance(data.get(key), str) or not data[key].strip():
+            _fail(path, key, "required text")
+    limit = data.get("time_limit_s")
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not 1 <= limit <= 3600:
+        _fail(path, "time_limit_s", f"bad value {limit!r}; expected seconds in [1, 3600]")
+    home = data.get("home_joints_rad")
+    if home is not None:
+        if (
+            not isinstance(home, list)
+            or len(home) != 6
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in home)
+        ):
+            _fail(path, "home_joints_rad", f"bad value {home!r}; expected 6 finite joint angles in rad")
+    overrides = data.get("overrides") or {}
+    if not isinstance(overrides, dict):
+        _fail(path, "overrides", "expected a mapping of config keys to values")
+    verified = data.get("instruction_verified", False)
+    if not isinstance(verified, bool):
+        _fail(path, "instruction_verified", "expected true or false")
+    return Task(
+        name=path.stem, instruction=data["instruction"].strip(), instruction_verified=verified,
+        time_limit_s=float(limit), reset=data["reset"].strip(), success=data["success"].strip(),
+        description=str(data.get("description", "")).strip(),
+        home_joints_rad=tuple(float(v) for v in home) if home is not None else None,
+        checkpoint_dir=data.get("checkpoint_dir"), tokenizer_dir=data.get("tokenizer_dir"), overrides=overrides,
+    )  # fmt: skip
+
+
+def all_tasks(directory: Path = TASK_DIR) -> dict[str, Task]:
+    return {p.stem: load_task(p) for p in sorted(directory.glob("*.yaml"))}
+
+
+def get_task(name: str, directory: Path = TASK_DIR) -> Task:
+    path = directory / f"{name}.yaml"
+    if not path.exists():
+        known = ", ".join(p.stem for p in sorted(directory.glob("*.yaml")))
+        raise UserError(f"unknown task {name!r}; known tasks: {known} (nova-uad tasks lists them)")
+    return load_task(path)

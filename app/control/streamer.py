@@ -13,7 +13,7 @@ checked before it is followed.
 from __future__ import annotations
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
 
 from app.control.safety import SafetyViolation
 
@@ -122,24 +122,24 @@ class ServoStreamer:
         self._hold()
         return True
 
-    def _plan(self) -> OutputParameter | None:
-        probe = OutputParameter(DOFS)
-        result = self._otg.update(self._inp, probe)
-        return probe if result in (Result.Working, Result.Finished) else None
+    def _plan(self) -> Trajectory | None:
+        """The trajectory the current input would give, computed without touching the streaming state
+        (probing through ``update`` would make Ruckig take the next real update for an unchanged input)."""
+        trajectory = Trajectory(DOFS)
+        result = self._otg.calculate(self._inp, trajectory)
+        return trajectory if result in (Result.Working, Result.Finished) else None
 
     @staticmethod
-    def _extrema_within(out: OutputParameter, low: np.ndarray, high: np.ndarray) -> bool:
+    def _extrema_within(trajectory: Trajectory, low: np.ndarray, high: np.ndarray) -> bool:
         tol = 1e-9
-        return all(
-            b.min >= low[j] - tol and b.max <= high[j] + tol for j, b in enumerate(out.trajectory.position_extrema)
-        )
+        return all(b.min >= low[j] - tol and b.max <= high[j] + tol for j, b in enumerate(trajectory.position_extrema))
 
     def step(self) -> np.ndarray:
         """Advance one servo period; returns the joint command to send now."""
         result = self._otg.update(self._inp, self._out)
         if result not in (Result.Working, Result.Finished):
             raise SafetyViolation(f"trajectory generation failed ({result})")
-        if self._out.new_calculation and not self._extrema_within(self._out, self.lower, self.upper):
+        if self._out.new_calculation and not self._extrema_within(self._out.trajectory, self.lower, self.upper):
             raise SafetyViolation("planned trajectory would leave the joint limits even when braking")
         q = np.array(self._out.new_position)
         self._out.pass_to_input(self._inp)

@@ -92,6 +92,12 @@ def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
         arm.close()
         raise ConnectionError(f"robot not ready: mode {state.mode_name}{', E-stop active' if state.estop else ''}")
     arm.enable(cfg.robot.payload.mass_kg, cfg.robot.payload.center_of_mass_m)
+    deadline = time.monotonic() + 2.0
+    while not arm.state().enabled:  # the feedback shows the new mode a packet or two later
+        if time.monotonic() > deadline:
+            arm.close()
+            raise ConnectionError(f"robot did not enable: mode {arm.state().mode_name}")
+        time.sleep(0.01)
     factory = synthetic_factory(arm, kinematics) if synthetic_factory else None
     cameras = {}
     for c in cfg.cameras:
@@ -169,6 +175,13 @@ class EpisodeRunner:
         last_latency_s = None
         t_act = 1.0 / cfg.policy.action_rate_hz
         deadline = time.monotonic() + duration_s
+
+        def running_aal() -> float:  # for the operator's status line, computed only when shown
+            chunks = list(timings)
+            if not chunks:
+                return 0.0
+            return compute_figures(list(loop.executed), chunks, chunks[0].request_ns, loop.action_period_ns).aal_ms
+
         warmup = _FIRST_EPISODE_OF_PROCESS[0]
         _FIRST_EPISODE_OF_PROCESS[0] = False
         try:
@@ -230,7 +243,8 @@ class EpisodeRunner:
                         for name, (frame, stamp) in frames.items():
                             recorder.frame(name, frame, stamp)
                 if on_status is not None:
-                    on_status(len(timings), len(loop.executed))
+                    warning = f"{recorder.dropped} log records dropped" if recorder and recorder.dropped else None
+                    on_status(len(timings), len(loop.executed), running_aal, warning)
                 time.sleep(0.002)
         except KeyboardInterrupt:
             loop.request_stop("operator stop (Ctrl-C)")

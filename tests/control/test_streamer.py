@@ -39,9 +39,9 @@ def check_limits(q: np.ndarray) -> None:
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(target, min_size=1, max_size=12))
-def test_any_target_sequence_stays_within_limits_and_hold_ends_at_rest(targets):
-    s = make()
+@given(st.lists(target, min_size=1, max_size=12), st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))
+def test_any_target_sequence_stays_within_limits_and_hold_ends_at_rest(targets, start):
+    s = make(np.array(start))
     commands = [s.position]
     for i, t in enumerate(targets):
         nxt = targets[i + 1] if i + 1 < len(targets) else None
@@ -103,3 +103,17 @@ def test_non_finite_targets_are_refused_and_counted():
     assert s.rejected_targets == 1
     for _ in range(10):
         assert np.allclose(s.step(), 0.0)
+
+
+def test_a_target_equal_to_the_start_pose_holds_there():
+    """Regression: probing a plan must not make Ruckig sample an empty trajectory (all-zero commands)."""
+    q0 = np.array([0.3, -0.4, -1.5, 0.2, 1.5, -0.1])
+    s = make(q0)
+    for _ in range(3):
+        s.set_target(q0)
+        for _ in range(STEPS_PER_ACTION):
+            assert np.allclose(s.step(), q0)
+    s.set_target(q0 + 0.02, q0 + 0.04)
+    for _ in range(3 * STEPS_PER_ACTION):
+        q = s.step()
+    assert np.all(q > q0) and np.all(np.abs(q - q0) < 0.05)

@@ -1,0 +1,165 @@
+"""`nova-uad report`: success rate and latency per task and mode, with the paper's intervals.
+
+Success rate: successes over labelled success/failure episodes (discards and unlabelled ones do
+not count), with its Wilson 95% interval. AAL and DBL: means over episodes with episode-bootstrap
+95% intervals (8,000 resamples, percentile), leaving out warm-up episodes as the paper does;
+success rates count every labelled episode. Speedup and the change in success rate are against a
+reference mode.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.logging.records import RunDir
+
+Z95 = 1.959963984540054
+BOOTSTRAP_RESAMPLES = 8000
+MODE_ORDER = ("vanilla", "n1", "rtc", "uad")
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def bootstrap_mean_interval(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> tuple[float, float]:
+    data = np.asarray(values, dtype=float)
+    if data.size == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = data[rng.integers(0, data.size, size=(resamples, data.size))].mean(axis=1)
+    return (float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5)))
+
+
+@dataclass
+class Row:
+    task: str
+    mode: str
+    labelled: int
+    successes: int
+    success_rate: float
+    success_ci: tuple[float, float]
+    latency_episodes: int
+    aal_ms: float
+    aal_ci: tuple[float, float]
+    dbl_ms: float
+    dbl_ci: tuple[float, float]
+    speedup: float = math.nan
+    success_change: float = math.nan
+
+
+def _row(task: str, mode: str, records: list[dict]) -> Row:
+    labelled = [r for r in records if r.get("label") in ("success", "failure")]
+    successes = sum(r["label"] == "success" for r in labelled)
+    timed = [r for r in records if not r.get("warmup") and r.get("label") != "discard"]
+    aal = [r["aal_ms"] for r in timed]
+    dbl = [r["dbl_ms"] for r in timed]
+    return Row(
+        task=task, mode=mode, labelled=len(labelled), successes=successes,
+        success_rate=successes / len(labelled) if labelled else math.nan,
+        success_ci=wilson_interval(successes, len(labelled)), latency_episodes=len(timed),
+        aal_ms=float(np.mean(aal)) if aal else math.nan, aal_ci=bootstrap_mean_interval(aal),
+        dbl_ms=float(np.mean(dbl)) if dbl else math.nan, dbl_ci=bootstrap_mean_interval(dbl),
+    )  # fmt: skip
+
+
+def build_report(runs: list[RunDir], reference: str = "vanilla") -> list[Row]:
+    records = [r for run in runs for r in run.episodes()]
+    rows = []
+    tasks = sorted({r["task"] for r in records})
+    for task in [*tasks, "overall"]:
+        chosen = records if task == "overall" else [r for r in records if r["task"] == task]
+        modes = sorted({r["mode"] for r in chosen}, key=lambda m: (MODE_ORDER.index(m) if m in MODE_ORDER else 99, m))
+        task_rows = [_row(task, m, [r for r in chosen if r["mode"] == m]) for m in modes]
+        ref = next((r for r in task_rows if r.mode == reference), None)
+        for r in task_rows:
+            if ref is not None:
+                r.speedup = ref.aal_ms / r.aal_ms if r.aal_ms and r.aal_ms > 0 else math.nan
+                r.success_change = r.success_rate - ref.success_rate
+        rows += task_rows
+    return rows
+
+
+def _pct(x: float) -> str:
+    return "-" if math.isnan(x) else f"{100 * x:.0f}%"
+
+
+def _ci(ci: tuple[float, float], pct: bool = False) -> str:
+    if any(math.isnan(v) for v in ci):
+        return "-"
+    return f"[{_pct(ci[0])}, {_pct(ci[1])}]" if pct else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
+
+
+HEADER = ["task", "mode", "n", "success", "success 95% CI", "AAL ms", "AAL 95% CI", "DBL ms", "DBL 95% CI",
+          "speedup", "success change"]  # fmt: skip
+
+
+def _cells(r: Row) -> list[str]:
+    def num(x, fmt="{:.1f}"):
+        return "-" if math.isnan(x) else fmt.format(x)
+
+    change = "-" if math.isnan(r.success_change) else f"{100 * r.success_change:+.0f} pt"
+    return [r.task, r.mode, str(r.labelled), _pct(r.success_rate), _ci(r.success_ci, pct=True), num(r.aal_ms),
+            _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.speedup, "{:.2f}x"), change]  # fmt: skip
+
+
+def as_table(rows: list[Row]) -> str:
+    cells = [HEADER] + [_cells(r) for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(HEADER))]
+    return "\n".join("  ".join(c[i].ljust(widths[i]) for i in range(len(HEADER))) for c in cells)
+
+
+def as_markdown(rows: list[Row], reference: str) -> str:
+    lines = [f"# nova-uad report (reference mode: {reference})", "",
+             "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]  # fmt: skip
+    lines += ["| " + " | ".join(_cells(r)) + " |" for r in rows]
+    lines += ["", "Success: Wilson 95% interval over labelled episodes. AAL/DBL: episode bootstrap, 8,000 resamples, "
+              "warm-up episodes left out."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def as_csv(rows: list[Row]) -> str:
+    out = io.StringIO()
+    w = csv.writer(out)
+    w.writerow(["task", "mode", "labelled", "successes", "success_rate", "success_lo", "success_hi", "latency_episodes",
+                "aal_ms", "aal_lo", "aal_hi", "dbl_ms", "dbl_lo", "dbl_hi", "speedup", "success_change"])  # fmt: skip
+    for r in rows:
+        w.writerow([r.task, r.mode, r.labelled, r.successes, r.success_rate, *r.success_ci, r.latency_episodes,
+                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.speedup, r.success_change])  # fmt: skip
+    return out.getvalue()
+
+
+def plot(rows: list[Row], path: Path) -> None:
+    """Success rate against AAL per mode (overall), both with their intervals: the paper's trade-off figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    overall = [r for r in rows if r.task == "overall" and not math.isnan(r.aal_ms)]
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=120)
+    for r in overall:
+        sr = 100 * (0 if math.isnan(r.success_rate) else r.success_rate)
+        yerr = [[sr - 100 * r.success_ci[0]], [100 * r.success_ci[1] - sr]] if r.labelled else None
+        xerr = [[r.aal_ms - r.aal_ci[0]], [r.aal_ci[1] - r.aal_ms]]
+        ax.errorbar(r.aal_ms, sr, xerr=xerr, yerr=yerr, fmt="o", capsize=4, label=r.mode)
+    ax.set_xlabel("AAL (ms)")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,256 @@
+"""`nova-uad run --task NAME`: the operator's loop of reset, home, episode and label.
+
+Pre-flight checks first (robot reachable and enabled with no error, cameras delivering, policy
+loaded, enough disk), then per episode: the task's reset instructions, a slow move to the home
+pose through ``move_to_joints``, the episode until its time limit or until the operator ends it
+(``e`` + Enter, or Ctrl-C: a controlled stop either way), and the label prompt. Each finished
+episode is appended to ``episodes.jsonl`` at once; ``--resume RUN`` continues a run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import shutil
+import sys
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from app.config import REPO_ROOT, Config, dump_yaml, load_config
+from app.control.motion import move_to_joints
+from app.control.safety import SafetyViolation
+from app.errors import UserError
+from app.logging.records import RunDir, checkpoint_identity, code_version
+from app.runtime.episode import EpisodeRunner, connect_hardware
+from app.runtime.session import SimWorld, build_engine
+from drivers.dobot.protocol import DobotError
+from tasks import Task, get_task
+
+MIN_FREE_DISK_BYTES = 2 * 1024**3
+END_KEY = "e"
+
+
+class Operator:
+    """Prompts on the terminal; lines come from a reader thread so the episode can watch for END_KEY."""
+
+    def __init__(self, interactive: bool, stream_in=None, stream_out=None):
+        self.interactive = interactive
+        self.out = stream_out or sys.stdout
+        self._lines: queue.Queue = queue.Queue()
+        self._peeked: str | None = None
+        if interactive:
+            source = stream_in or sys.stdin
+            threading.Thread(target=self._read, args=(source,), daemon=True, name="operator-input").start()
+
+    def _read(self, source) -> None:
+        for line in source:
+            self._lines.put(line.rstrip("\n"))
+        self._lines.put(None)  # end of input
+
+    def say(self, text: str) -> None:
+        print(text, file=self.out, flush=True)
+
+    def ask(self, prompt: str) -> str:
+        self.out.write(prompt)
+        self.out.flush()
+        if self._peeked is not None:
+            line, self._peeked = self._peeked, None
+        else:
+            line = self._lines.get()
+        if line is None:
+            raise UserError("input ended (stdin closed) while waiting for the operator")
+        return line.strip()
+
+    def end_requested(self) -> bool:
+        """True (and consumed) if the next typed line is END_KEY; other lines are kept for the prompts."""
+        if not self.interactive:
+            return False
+        if self._peeked is None:
+            try:
+                self._peeked = self._lines.get_nowait()
+            except queue.Empty:
+                return False
+        if self._peeked is not None and self._peeked.strip().lower() == END_KEY:
+            self._peeked = None
+            return True
+        return False
+
+    def status(self, text: str) -> None:
+        if self.out.isatty():
+            self.out.write("\r" + text.ljust(100)[:100])
+            self.out.flush()
+
+    def label(self) -> tuple[str | None, str]:
+        if not self.interactive:
+            return None, ""
+        choices = {"s": "success", "f": "failure", "d": "discard"}
+        while True:
+            answer = self.ask("label this episode: [s]uccess, [f]ailure or [d]iscard? ").lower()
+            if answer in choices or answer in choices.values():
+                label = choices.get(answer, answer)
+                break
+            self.say(f"  please answer s, f or d (got {answer!r})")
+        note = self.ask("note (optional, Enter to skip): ")
+        return label, note
+
+
+def preflight(cfg: Config, hw, loaded, run_base: Path, say) -> None:
+    state = hw.arm.state()
+    if state.error or state.estop or not state.enabled:
+        raise UserError(f"pre-flight: robot not ready (mode {state.mode_name}{', E-stop' if state.estop else ''})")
+    say(f"pre-flight: robot {cfg.robot.address} enabled, mode {state.mode_name}, no error")
+    deadline = time.monotonic() + 3.0
+    for name, cam in hw.cameras.items():
+        while True:
+            try:
+                frame, _ = cam.latest()
+                break
+            except RuntimeError as exc:
+                if time.monotonic() > deadline:
+                    raise UserError(f"pre-flight: {exc}") from None
+                time.sleep(0.05)
+        say(f"pre-flight: camera {name} delivering {frame.shape[1]}x{frame.shape[0]}")
+    if loaded is not None:
+        say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
+    free = shutil.disk_usage(run_base).free
+    if free < MIN_FREE_DISK_BYTES:
+        raise UserError(f"pre-flight: only {free / 1024**3:.1f} GiB free under {run_base}")
+    say(f"pre-flight: {free / 1024**3:.0f} GiB free for recordings")
+
+
+def move_home(cfg: Config, hw, task: Task) -> None:
+    goal = np.asarray(task.home_joints_rad or cfg.robot.home_joints_rad, dtype=float)
+    r = cfg.robot
+
+    def send(q):
+        hw.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
+
+    try:
+        move_to_joints(cfg, hw.arm.state().q_rad, goal, send, hw.kinematics)
+    except (SafetyViolation, DobotError, ConnectionError, RuntimeError) as exc:
+        with contextlib.suppress(Exception):
+            hw.arm.stop()
+        raise UserError(f"move to the home pose stopped: {exc}") from None
+
+
+def _episode_record(task: Task, index: int, result, label, note) -> dict:
+    return {
+        "task": task.name, "index": index, "episode_id": result.episode_id, "mode": result.mode,
+        "parameters": result.parameters, "instruction": task.instruction, "label": label, "note": note,
+        "started_at": result.started_at, "duration_s": result.duration_s, "chunks": result.chunks,
+        "executed_actions": result.executed_actions, "aal_ms": result.aal_ms, "dbl_ms": result.dbl_ms,
+        "wait_ms": result.wait_ms, "stop_reason": result.stop_reason, "faulted": result.faulted,
+        "warmup": result.warmup, "recording": result.recording,
+    }  # fmt: skip
+
+
+def run_task_command(args) -> int:
+    if args.resume:
+        run = RunDir.open(args.resume)
+        meta = run.meta
+        task = get_task(meta["task"])
+        cfg = load_config(run.path / "config.yaml")
+        mock = meta.get("mock", False)
+        target = int(meta["episodes"])
+    else:
+        task = get_task(args.task)
+        overrides = [*task.config_overrides(), *args.overrides]
+        if args.mode:
+            overrides.append(f"uad.mode={args.mode}")
+        cfg = load_config(args.config, overrides)
+        mock = args.mock
+        target = args.episodes
+        run = None
+    time_limit = args.time_limit_s or task.time_limit_s
+    operator = Operator(interactive=not args.non_interactive)
+    say = operator.say
+    if not task.instruction_verified and not mock:
+        if args.non_interactive:
+            raise UserError(f"task {task.name}: instruction {task.instruction!r} is unverified; confirm it "
+                            "interactively before running it on the real arm")  # fmt: skip
+        answer = operator.ask(f"task {task.name}: the instruction {task.instruction!r} is not verified against the "
+                              "checkpoint's finetuning prompts. Type yes to use it: ")  # fmt: skip
+        if answer.lower() != "yes":
+            raise UserError("instruction not confirmed; nothing was run")
+
+    loaded = None
+    if cfg.policy.torch_threads:
+        import torch
+
+        torch.set_num_threads(cfg.policy.torch_threads)
+    if not args.sleeping_policy:
+        from app.policy.loading import load_policy, resolve
+
+        loaded = load_policy(cfg.policy)
+    base = Path(args.runs_dir) if args.runs_dir else (REPO_ROOT / cfg.logging.run_dir)
+    base.mkdir(parents=True, exist_ok=True)
+    world = SimWorld(cfg) if mock else contextlib.nullcontext()
+    with world:
+        run_cfg = world.config() if mock else cfg
+        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory if mock else None)
+        engine = None
+        try:
+            preflight(run_cfg, hw, loaded, base, say)
+            engine, parameters = build_engine(run_cfg, loaded, (0.13, 0.02) if args.sleeping_policy else None, say)
+            if run is None:
+                run_id = f"{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{task.name}-{cfg.uad.mode}"
+                ckpt = checkpoint_identity(resolve(cfg.policy.checkpoint_dir)) if loaded is not None else None
+                created = datetime.now(UTC).isoformat(timespec="seconds")
+                meta = {"task": task.name, "mode": cfg.uad.mode, "episodes": target, "mock": mock,
+                        "checkpoint": ckpt, "code_version": code_version(), "parameters": parameters,
+                        "instruction": task.instruction, "created_at": created}  # fmt: skip
+                run = RunDir.create(base, run_id, meta, dump_yaml(cfg))
+            _episodes(run, run_cfg, task, engine, hw, parameters, target, time_limit, operator)
+        except KeyboardInterrupt:
+            say("\nstopped by the operator")
+        finally:
+            if engine is not None:
+                engine.close()
+            hw.close()
+    finished = run.finished() if run is not None else []
+    say(f"{len(finished)} of {target} episodes finished")
+    if run is not None:
+        say(f"run directory: {run.path}")
+    return 0
+
+
+def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, target, time_limit, operator) -> None:
+    say = operator.say
+    while len(run.finished()) < target:
+        index = max((r["index"] for r in run.episodes()), default=-1) + 1
+        say(f"\nepisode {index} ({len(run.finished())} of {target} done) - task {task.name}: {task.instruction}")
+        if operator.interactive:
+            operator.ask(f"reset: {task.reset}\npress Enter when the scene is ready ")
+        say("moving to the home pose ...")
+        move_home(cfg, hw, task)
+        runner = EpisodeRunner(cfg, engine, hw, task.instruction, run.path, parameters)
+        start = time.monotonic()
+        last_status = [0.0]
+
+        def status(chunks, executed, aal_ms, warning, runner=runner, start=start, index=index, last=last_status):
+            if operator.end_requested():
+                runner.request_stop("operator ended the episode")
+            now = time.monotonic()
+            if now - last[0] > 0.25:
+                last[0] = now
+                warn = f"  WARNING {warning}" if warning else ""
+                operator.status(f"episode {index}  {now - start:5.1f} s  chunks {chunks}  AAL {aal_ms():5.1f} ms  "
+                                f"({END_KEY} + Enter or Ctrl-C ends it){warn}")  # fmt: skip
+
+        say(f"running for up to {time_limit:.0f} s (type {END_KEY} + Enter or press Ctrl-C to end it)")
+        result = runner.run(time_limit, on_status=status)
+        operator.status("")
+        say(f"episode {index}: {result.chunks} chunks, AAL {result.aal_ms:.1f} ms, DBL {result.dbl_ms:.1f} ms; "
+            f"stop: {result.stop_reason}")  # fmt: skip
+        if result.faulted:
+            say(f"WARNING: the episode ended on a fault: {result.stop_reason}")
+        say(f"success criterion: {task.success}")
+        label, note = operator.label()
+        run.append(_episode_record(task, index, result, label, note))
+        if result.faulted and not result.stopped_at_rest:
+            raise UserError(f"episode {index} ended on a fault the arm could not be stopped from cleanly: "
+                            f"{result.stop_reason}; check the robot, then --resume {run.path}")  # fmt: skip

@@ -1,0 +1,110 @@
+"""The operator workflow end to end on the mock: a scripted operator, resume after a kill, bad input."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app.config import CONFIG_DIR
+from app.logging.records import RunDir
+
+CLI = [sys.executable, "-m", "app.cli"]
+BASE = [*CLI, "run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
+
+
+def last_line(text):
+    return text.strip().splitlines()[-1]
+
+
+def test_scripted_operator_runs_two_labelled_episodes(tmp_path):
+    # reset Enter, label s + note, reset Enter, label f + empty note
+    script = "\ns\nlooked good\n\nf\n\n"
+    proc = subprocess.run([*BASE, "--episodes", "2", "--time-limit-s", "2", "--runs-dir", str(tmp_path)],
+                          input=script, capture_output=True, text=True, timeout=240)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    run_dir = Path(last_line(proc.stdout).removeprefix("run directory: "))
+    assert run_dir.parent == tmp_path
+    records = RunDir.open(run_dir).episodes()
+    assert [(r["index"], r["label"], r["note"]) for r in records] == [(0, "success", "looked good"), (1, "failure", "")]
+    for r in records:
+        assert r["task"] == "button" and r["mode"] == "uad" and r["stop_reason"] == "time limit"
+        assert Path(r["recording"]).exists() and r["chunks"] >= 1 and r["aal_ms"] > 0
+    meta = json.loads((run_dir / "run.json").read_text())
+    assert meta["code_version"] and meta["episodes"] == 2 and (run_dir / "config.yaml").exists()
+    assert records[0]["warmup"] is True and records[1]["warmup"] is False
+
+
+def test_operator_can_end_an_episode_and_discards_do_not_count(tmp_path):
+    script = "\ne\nd\n\n\ns\n\n"  # end the first early, discard it; the second runs to its limit
+    proc = subprocess.run([*BASE, "--episodes", "1", "--time-limit-s", "3", "--runs-dir", str(tmp_path)],
+                          input=script, capture_output=True, text=True, timeout=240)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    records = RunDir.open(last_line(proc.stdout).removeprefix("run directory: ")).episodes()
+    assert [r["label"] for r in records] == ["discard", "success"]
+    assert records[0]["stop_reason"] == "operator ended the episode" and records[0]["duration_s"] < 2.5
+
+
+def test_killed_run_resumes_without_losing_or_duplicating(tmp_path):
+    cmd = [*BASE, "--episodes", "3", "--time-limit-s", "2", "--runs-dir", str(tmp_path), "--non-interactive"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 180
+    run_dir = None
+    while time.monotonic() < deadline:  # wait until one episode is recorded, then kill mid-episode
+        dirs = list(tmp_path.glob("*-button-uad"))
+        if dirs and (dirs[0] / "episodes.jsonl").exists() and (dirs[0] / "episodes.jsonl").read_text().count("\n") >= 1:
+            run_dir = dirs[0]
+            break
+        time.sleep(0.1)
+    assert run_dir is not None
+    time.sleep(0.8)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    before = RunDir.open(run_dir).episodes()
+    assert 1 <= len(before) <= 2
+    resumed = subprocess.run([*CLI, "run", "--resume", str(run_dir), "--non-interactive", "--sleeping-policy",
+                              "--time-limit-s", "2"], capture_output=True, text=True, timeout=240)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    after = RunDir.open(run_dir).episodes()
+    assert [r["index"] for r in after] == [0, 1, 2]
+    assert [r["episode_id"] for r in after[: len(before)]] == [r["episode_id"] for r in before]
+    assert last_line(resumed.stdout) == f"run directory: {run_dir}"
+
+
+def test_label_command_sets_and_refuses(tmp_path):
+    run = RunDir.create(tmp_path, "r1", {"task": "button", "mode": "uad", "episodes": 1}, "x: 1\n")
+    run.append({"task": "button", "index": 0, "mode": "uad", "label": None, "aal_ms": 1.0, "dbl_ms": 2.0,
+                "warmup": False, "stop_reason": "time limit", "note": ""})  # fmt: skip
+    ok = subprocess.run([*CLI, "label", str(run.path), "0", "success", "--note", "ok"], capture_output=True, text=True)
+    assert ok.returncode == 0 and run.episodes()[0]["label"] == "success" and run.episodes()[0]["note"] == "ok"
+    missing = subprocess.run([*CLI, "label", str(run.path), "7", "failure"], capture_output=True, text=True)
+    assert missing.returncode != 0 and missing.stderr.startswith("error: ") and "no episode 7" in missing.stderr
+    not_run = subprocess.run([*CLI, "label", str(tmp_path), "0", "failure"], capture_output=True, text=True)
+    assert not_run.returncode != 0 and "not a run directory" in not_run.stderr and "Traceback" not in not_run.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "--task", "juggling", "--mock"], "unknown task 'juggling'"),
+        (["run", "--mock"], "run needs --task"),
+        (["report", "/nonexistent/run"], "not a run directory"),
+        (["run", "--resume", "/nonexistent/run"], "not a run directory"),
+    ],
+)
+def test_bad_input_gives_one_line(args, message):
+    proc = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_unverified_instruction_needs_confirmation_on_the_real_arm(tmp_path):
+    real = [*CLI, "run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
+    proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "unverified" in proc.stderr
+    refused = subprocess.run(real, input="no\n", capture_output=True, text=True, timeout=60)
+    assert refused.returncode != 0 and "not confirmed" in refused.stderr
