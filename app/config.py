@@ -36,6 +36,7 @@ CALIBRATION_KEYS = (
     "robot.home_joints_rad",
     "robot.tool_offset",
     "safety.workspace_box_m",
+    "camera_calibration.*",
 )
 CALIBRATION_META_KEYS = ("calibration",)
 
@@ -220,6 +221,30 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class CameraExtrinsics:
+    # wrist: the camera's pose in the tool (flange) frame, eye-in-hand; world: its pose in the base frame.
+    mount: Literal["wrist", "world"]
+    translation_m: Vec3
+    rotation_axis_angle_rad: Vec3
+
+
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Written by `nova-uad calibrate`; every part optional until its tool has run."""
+
+    source: str | None = None  # the stable device path bound to this camera role
+    width: int | None = None
+    height: int | None = None
+    camera_matrix: Mat3 | None = None  # pixels
+    distortion: tuple[float, float, float, float, float] | None = None  # OpenCV k1 k2 p1 p2 k3
+    rms_px: float | None = None
+    extrinsics: CameraExtrinsics | None = None
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     run_dir: str = "runs"
     rerun: bool = True
@@ -234,6 +259,7 @@ class Config:
     uad: UADConfig = UADConfig()
     safety: SafetyConfig = SafetyConfig()
     logging: LoggingConfig = LoggingConfig()
+    camera_calibration: dict[str, CameraCalibration] = field(default_factory=dict)
     # Where each top-level key came from, for messages; not part of the config's meaning.
     sources: tuple[str, ...] = field(default=(), compare=False, repr=False)
 
@@ -340,9 +366,18 @@ def load_config(
         data = _merge(data, _nest(key, value), origins, "--set")
 
     cfg = _build(Config, data, "", origins, str(path.resolve()))
-    cfg = dataclasses.replace(cfg, sources=tuple(sorted(set(origins.values()))))
+    cfg = dataclasses.replace(cfg, cameras=_bound_cameras(cfg), sources=tuple(sorted(set(origins.values()))))
     validate(cfg, origins, str(path.resolve()))
     return cfg
+
+
+def _bound_cameras(cfg: Config) -> tuple[CameraConfig, ...]:
+    """Camera roles bound to stable device paths by `calibrate cameras` replace the configured source."""
+    out = []
+    for cam in cfg.cameras:
+        bound = cfg.camera_calibration.get(cam.name)
+        out.append(dataclasses.replace(cam, source=bound.source) if bound and bound.source else cam)
+    return tuple(out)
 
 
 def _calibration_overlay(path: Path) -> dict:
@@ -354,7 +389,7 @@ def _calibration_overlay(path: Path) -> dict:
             raise ConfigError(f"{path}: {section}: must be a mapping")
         for key in body:
             full = f"{section}.{key}"
-            if full not in CALIBRATION_KEYS:
+            if full not in CALIBRATION_KEYS and f"{section}.*" not in CALIBRATION_KEYS:
                 raise ConfigError(f"{path}: {full}: a calibration overlay may set only {', '.join(CALIBRATION_KEYS)}")
     return data
 
@@ -414,8 +449,15 @@ def _convert(tp: Any, value: Any, path: str, origins: dict, src: str, meta: dict
         ):
             _fail(origins, src, path, value, _describe(tp))
         return value
+    if tp is type(None):
+        if value is not None:
+            _fail(origins, src, path, value, "null")
+        return None
     if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
+        args = typing.get_args(tp)
+        if type(None) in args and len(args) == 2:  # Optional: a non-null value keeps its precise error
+            return None if value is None else _convert(args[0], value, path, origins, src, meta)
+        for arg in args:
             try:
                 return _convert(arg, value, path, origins, src, meta)
             except ConfigError:
@@ -556,6 +598,19 @@ def validate(cfg: Config, origins: dict | None = None, src: str = "<config>") ->
         if cam not in names:
             refuse(f"policy.features.images.{key}", f"camera {cam!r} is not in cameras ({', '.join(names) or 'none'})")
     _validate_layout(p, refuse)
+
+    for name, cal in cfg.camera_calibration.items():
+        if name not in names:
+            refuse(f"camera_calibration.{name}", f"no camera named {name!r} in cameras ({', '.join(names) or 'none'})")
+        if cal.camera_matrix is not None:
+            k = cal.camera_matrix
+            if not (k[0][0] > 0 and k[1][1] > 0 and k[2] == (0.0, 0.0, 1.0) and k[1][0] == 0 and k[0][1] == 0):
+                refuse(
+                    f"camera_calibration.{name}.camera_matrix",
+                    f"{k} is not a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]",
+                )
+            if cal.distortion is None or cal.width is None or cal.height is None:
+                refuse(f"camera_calibration.{name}", "camera_matrix needs distortion, width and height")
 
     if u.mode == "uad":
         if u.urgent_steps >= u.num_steps:
