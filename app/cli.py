@@ -179,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="folder for report.md and report.csv (default: the first run's)")
     report.add_argument("--plot", metavar="FILE.png", help="draw success rate against AAL per mode")
 
+    from calibration.cli import add_arguments as add_calibration_arguments
+
+    add_calibration_arguments(sub)
+
     from drivers.mock.standalone import add_arguments
 
     mock = sub.add_parser(
@@ -291,6 +295,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from calibration.cli import run
+
+    return run(args)
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     from drivers.mock.standalone import run
 
@@ -328,6 +338,7 @@ COMMANDS = {
     "tasks": cmd_tasks,
     "label": cmd_label,
     "report": cmd_report,
+    "calibrate": cmd_calibrate,
 }
 
 

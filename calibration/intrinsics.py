@@ -12,6 +12,7 @@ from calibration.board import Board, detect, sharpness
 MIN_VIEWS = 8
 MIN_SHARPNESS = 20.0
 DUPLICATE_PX = 8.0  # mean corner displacement below which two views add nothing
+OUTLIER_FACTOR = 3.0  # a view with more than 3x the median reprojection error is dropped once
 
 
 class CalibrationError(RuntimeError):
@@ -59,13 +60,25 @@ def calibrate_intrinsics(board: Board, frames: list[np.ndarray], min_views: int 
             + ", ".join(f"{v} {k}" for k, v in rejected.items())
             + "); move the board through more poses"
         )
+    rms, k, dist, per_view = _calibrate(board, views, (width, height))
+    # One pass of outlier rejection: a view far worse than the rest is a bad detection, not information.
+    worst = float(np.median(per_view)) * OUTLIER_FACTOR
+    good = [v for v, e in zip(views, per_view) if e <= worst]
+    if len(good) < len(views) and len(good) >= min_views:
+        rejected["outlier"] = len(views) - len(good)
+        views = good
+        rms, k, dist, per_view = _calibrate(board, views, (width, height))
+    return IntrinsicsResult(k, dist.reshape(-1)[:5], float(rms), per_view, width, height, len(views), rejected)
+
+
+def _calibrate(board: Board, views: list[np.ndarray], size: tuple[int, int]):
     obj = [board.object_points().astype(np.float32)] * len(views)
     img = [v.astype(np.float32).reshape(-1, 1, 2) for v in views]
-    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, (width, height), None, None)
+    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
     if not np.all(np.isfinite(k)) or k[0, 0] <= 0:
         raise CalibrationError("calibration diverged (degenerate views: tilt the board more)")
     per_view = []
     for o, i, r, t in zip(obj, img, rvecs, tvecs):
         proj, _ = cv2.projectPoints(o, r, t, k, dist)
         per_view.append(float(np.sqrt(np.mean(np.sum((proj - i) ** 2, axis=2)))))
-    return IntrinsicsResult(k, dist.reshape(-1)[:5], float(rms), per_view, width, height, len(views), rejected)
+    return rms, k, dist, per_view

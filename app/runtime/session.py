@@ -147,7 +147,7 @@ class SimWorld:
         return dataclasses.replace(self.cfg, robot=robot)
 
     @staticmethod
-    def synthetic_factory(arm, kinematics):
+    def synthetic_factory(arm, kinematics, calibration_board: bool = False):
         from drivers.mock.cameras import SyntheticCamera, SyntheticCameraConfig
 
         last = {"q": arm.state().q_rad}
@@ -161,8 +161,9 @@ class SimWorld:
 
         def make(name: str, width: int, height: int, fps: int):
             view = "wrist" if name == "wrist" else "front"
-            return SyntheticCamera(SyntheticCameraConfig(fps=fps, width=width, height=height, view=view), joints,
-                                   kinematics)  # fmt: skip
+            config = SyntheticCameraConfig(fps=fps, width=width, height=height, view=view,
+                                           calibration_board=calibration_board)  # fmt: skip
+            return SyntheticCamera(config, joints, kinematics)
 
         return make
 

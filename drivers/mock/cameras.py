@@ -21,6 +21,7 @@ from lerobot.cameras.configs import CameraConfig
 @dataclass
 class SyntheticCameraConfig(CameraConfig):
     view: str = "front"  # front | wrist
+    calibration_board: bool = False  # render the mock scene's checkerboard with its known camera model
 
 
 class SyntheticCamera(Camera):
@@ -50,6 +51,10 @@ class SyntheticCamera(Camera):
 
     def read(self) -> np.ndarray:
         q = np.asarray(self.joints_source(), dtype=float)
+        if self.config.calibration_board:
+            from drivers.mock.scene import render_board_view
+
+            return render_board_view(self.config.view, q, self.kinematics, self.width or 224, self.height or 224)
         return self.render_front(q) if self.config.view == "front" else self.render_wrist(q)
 
     def async_read(self, timeout_ms: float = 200) -> np.ndarray:
