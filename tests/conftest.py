@@ -1,6 +1,11 @@
+import os
 import socket
+import tempfile
 
 import pytest
+
+# Tuned-U results and other caches go to a throw-away folder, never the developer's ~/.cache.
+os.environ["NOVA_UAD_CACHE"] = tempfile.mkdtemp(prefix="nova-uad-test-cache-")
 
 
 @pytest.fixture
