@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="folder for report.md and report.csv (default: the first run's)")
     report.add_argument("--plot", metavar="FILE.png", help="draw success rate against AAL per mode")
 
-    from calibration.cli import add_arguments as add_calibration_arguments
+    from calibration.arguments import add_arguments as add_calibration_arguments
 
     add_calibration_arguments(sub)
 

@@ -6,8 +6,6 @@ import signal
 import sys
 import threading
 
-from drivers.mock.controller import MockController, MockSettings
-
 
 def add_arguments(p) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
@@ -23,6 +21,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from drivers.mock.controller import MockController, MockSettings
+
     settings = MockSettings(
         host=args.host, dashboard_port=args.dashboard_port, feedback_port=args.feedback_port,
         motion_port=args.motion_port, firmware=args.firmware, tcp_mode=not args.not_tcp,
