@@ -68,6 +68,7 @@ class Hardware:
     kinematics: Nova2Kinematics
     cameras: dict[str, CameraStream]
     gripper: GripperWorker | None
+    simulated_gripper: object | None = None  # the virtual-CAN gripper, when the config names one
 
     def close(self) -> None:
         for cam in self.cameras.values():
@@ -77,11 +78,18 @@ class Hardware:
             close = getattr(self.gripper.gripper, "close", None)
             if close is not None:
                 close()
+        if self.simulated_gripper is not None:
+            self.simulated_gripper.stop()
         self.arm.close()
 
 
 def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
-    """Connect the arm (enabled with the payload), the cameras and the gripper, as the config says."""
+    """Connect the arm (enabled with the payload), the cameras and the gripper, as the config says.
+
+    ``synthetic`` cameras are rendered in this process from the arm's feedback, and a gripper on
+    python-can's ``virtual`` interface is simulated in this process too (that bus is in-process), so
+    the sim config works against `nova-uad episode --mock` and a standalone `nova-uad mock` alike.
+    """
     from drivers.gripper.can_gripper import CanGripper, ToolDoGripper
 
     arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
@@ -98,18 +106,26 @@ def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
             arm.close()
             raise ConnectionError(f"robot did not enable: mode {arm.state().mode_name}")
         time.sleep(0.01)
+    if synthetic_factory is None and any(c.source == "synthetic" for c in cfg.cameras):
+        from app.runtime.session import SimWorld
+
+        synthetic_factory = SimWorld.synthetic_factory
     factory = synthetic_factory(arm, kinematics) if synthetic_factory else None
     cameras = {}
     for c in cfg.cameras:
         cameras[c.name] = CameraStream(
             c.name, open_camera(c.name, c.source, c.width, c.height, c.fps, factory), cfg.safety.camera_stale_s
         ).start()
-    gripper = None
+    gripper = simulated = None
     if cfg.gripper.kind == "can":
+        if cfg.gripper.can_interface == "virtual":
+            from drivers.mock.gripper import MockCanGripper
+
+            simulated = MockCanGripper(cfg.gripper).start()
         gripper = GripperWorker(CanGripper(cfg.gripper)).start()
     elif cfg.gripper.kind == "tool_do":
         gripper = GripperWorker(ToolDoGripper(arm, cfg.gripper.tool_do_index)).start()
-    return Hardware(arm, kinematics, cameras, gripper)
+    return Hardware(arm, kinematics, cameras, gripper, simulated)
 
 
 def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict, np.ndarray, dict]:

@@ -115,7 +115,7 @@ def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None 
 
 
 class SimWorld:
-    """The mock controller (child process), the virtual-CAN gripper and synthetic cameras."""
+    """The mock controller in a child process (the gripper and cameras are simulated by connect_hardware)."""
 
     def __init__(self, cfg: Config):
         from drivers.mock.controller import MockSettings
@@ -124,20 +124,11 @@ class SimWorld:
         self.cfg = cfg
         self.mock = MockProcess(MockSettings(firmware=cfg.robot.firmware,
                                              initial_joints_rad=tuple(cfg.robot.home_joints_rad)))  # fmt: skip
-        self.gripper = None
-
     def __enter__(self) -> SimWorld:
         self.mock.start()
-        g = self.cfg.gripper
-        if g.kind == "can" and g.can_interface == "virtual":
-            from drivers.mock.gripper import MockCanGripper
-
-            self.gripper = MockCanGripper(g).start()
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.gripper is not None:
-            self.gripper.stop()
         self.mock.stop()
 
     def config(self) -> Config:

@@ -20,7 +20,7 @@ def open_camera(name: str, source: str, width: int, height: int, fps: int, synth
     """A LeRobot camera for a config entry; ``synthetic`` sources come from ``synthetic_factory``."""
     if source == "synthetic":
         if synthetic_factory is None:
-            raise ValueError(f"camera {name}: source 'synthetic' needs the mock (configs/sim.yaml)")
+            raise ValueError(f"camera {name}: source 'synthetic' needs a synthetic camera factory")
         return synthetic_factory(name, width, height, fps)
     from lerobot.cameras.opencv import OpenCVCamera, OpenCVCameraConfig
 

@@ -105,7 +105,7 @@ MOCK_FAULTS = {
     "queue full": (lambda w, hw, r: w.mock.call("set_queue_full", True), "QueueFullError"),
     "queue lag": (lambda w, hw, r: w.mock.call("set_queue_lag", True), "queue"),
     "camera stalled": (lambda w, hw, r: setattr(hw.cameras["front"].camera, "stalled", True), "camera front"),
-    "gripper silent": (lambda w, hw, r: setattr(w.gripper, "silent", True), "gripper"),
+    "gripper silent": (lambda w, hw, r: setattr(hw.simulated_gripper, "silent", True), "gripper"),
     "operator stop": (lambda w, hw, r: r.request_stop("operator stop (Ctrl-C)"), "operator"),
 }
 
