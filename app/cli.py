@@ -113,6 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="sleeping (default: T_VLM 130 ms, T_D 20 ms), tiny, or checkpoint (policy.checkpoint_dir)",
     )
     latency.add_argument("--json", action="store_true", help="print one JSON object")
+    remote = bench_sub.add_parser("remote", help="AAL and DBL local vs remote (gRPC, loopback) at 0, 5, 20 ms RTT")
+    _add_config_args(remote)
+    remote.add_argument("--seconds", type=float, default=5.0, help="episode length per setup (default 5 s)")
+    remote.add_argument("--json", action="store_true", help="print one JSON object")
     driver = bench_sub.add_parser(
         "driver", help="feedback period p50/p99/max, packet parse time, ServoJ round trip (mock on loopback)"
     )
@@ -178,6 +182,18 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--reference", default="vanilla", help="mode speedups and success changes compare with")
     report.add_argument("--out", help="folder for report.md and report.csv (default: the first run's)")
     report.add_argument("--plot", metavar="FILE.png", help="draw success rate against AAL per mode")
+
+    serve = sub.add_parser(
+        "serve",
+        help="serve the policy to a robot PC over gRPC (run on the GPU host), until Ctrl-C",
+        description=(
+            "Loads the checkpoint once and streams each chunk back as it is released: urgent actions first, then "
+            "the tail. Binds remote.bind (127.0.0.1:50051 by default); requires the token in $NOVA_UAD_TOKEN "
+            "(remote.token_env) when set, and TLS when remote.tls_cert and remote.tls_key are set."
+        ),
+    )
+    _add_config_args(serve)
+    serve.add_argument("--bind", help="override remote.bind, e.g. 0.0.0.0:50051 (port 0: any free port)")
 
     from calibration.arguments import add_arguments as add_calibration_arguments
 
@@ -295,6 +311,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.remote.serve import serve_command
+
+    return serve_command(load_config(args.config, args.overrides), args)
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from calibration.cli import run
 
@@ -313,6 +335,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         return main_driver_bench(args)
     cfg = load_config(args.config, args.overrides)
+    if args.bench == "remote":
+        from app.remote.bench import main_remote_bench
+
+        return main_remote_bench(args, cfg)
     if args.bench == "latency":
         from app.runtime.bench import main_latency_bench
 
@@ -339,6 +365,7 @@ COMMANDS = {
     "label": cmd_label,
     "report": cmd_report,
     "calibrate": cmd_calibrate,
+    "serve": cmd_serve,
 }
 
 

@@ -197,6 +197,8 @@ class PolicyConfig:
     # Chunk-start reference: the measured pose (QActual) or the last commanded one.
     chunk_reference: Literal["measured", "commanded"] = "measured"
     features: FeatureMapping = FeatureMapping()
+    # HOST:PORT of a `nova-uad serve` GPU host; unset: the policy runs in this process.
+    remote: str | None = None
 
 
 @dataclass(frozen=True)
@@ -245,6 +247,21 @@ class CameraCalibration:
 
 
 @dataclass(frozen=True)
+class RemoteConfig:
+    """`nova-uad serve` (the GPU host) and its client (the robot PC)."""
+
+    bind: str = "127.0.0.1:50051"  # the server's interface and port
+    token_env: str = "NOVA_UAD_TOKEN"  # environment variable holding the shared token; unset: no token
+    tls_cert: str | None = None  # server: certificate and key files; client: the CA/cert to trust
+    tls_key: str | None = None
+    max_message_bytes: int = field(default=8 * 1024**2, metadata=_check(1024, 256 * 1024**2))
+    heartbeat_period_s: float = field(default=0.5, metadata=_check(0.0, 10.0, lo_open=True))
+    link_timeout_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
+    session_timeout_s: float = field(default=5.0, metadata=_check(0.0, 600.0, lo_open=True))
+    jpeg_quality: int = field(default=90, metadata=_check(10, 100))
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     run_dir: str = "runs"
     rerun: bool = True
@@ -260,6 +277,7 @@ class Config:
     safety: SafetyConfig = SafetyConfig()
     logging: LoggingConfig = LoggingConfig()
     camera_calibration: dict[str, CameraCalibration] = field(default_factory=dict)
+    remote: RemoteConfig = RemoteConfig()
     # Where each top-level key came from, for messages; not part of the config's meaning.
     sources: tuple[str, ...] = field(default=(), compare=False, repr=False)
 

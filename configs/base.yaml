@@ -64,6 +64,7 @@ policy:
   action_representation: ee_chunk_relative  # ee_chunk_relative | joint_chunk_relative | joint_absolute | ee_absolute | ee_incremental
   action_frame: base           # frame of ee_* pose changes: base | tool
   chunk_reference: measured    # chunk-start pose: measured (QActual) | commanded
+  remote: null                 # HOST:PORT of a `nova-uad serve` GPU host; null: run the policy here
   features:                    # must match the checkpoint's own config (checked at load)
     images: {}                 # observation.images.<key>: camera name (sim.yaml / real.yaml set them)
     state:                     # observation.state, in order
@@ -93,6 +94,17 @@ safety:
   inference_stall_s: 2.0       # a chunk not done in this long: controlled stop
   camera_stale_s: 0.5          # a camera without a new frame for this long: controlled stop
   max_queue_lag: 8             # ServoJ queue ids ahead of CurrentCommandId before stopping
+
+remote:                        # remote inference: `nova-uad serve` on a GPU host, policy.remote on the robot PC
+  bind: 127.0.0.1:50051        # the server's interface:port (loopback by default; a LAN address to serve a robot PC)
+  token_env: NOVA_UAD_TOKEN    # env var with the shared token both sides must hold; unset: no token required
+  tls_cert: null               # server: certificate file (with tls_key); client: the certificate to trust
+  tls_key: null
+  max_message_bytes: 8388608   # larger observations are refused
+  heartbeat_period_s: 0.5      # the robot PC pings this often
+  link_timeout_s: 2.0          # no answer for this long: the link is lost, the arm stops
+  session_timeout_s: 5.0       # a robot session silent this long is closed and another may connect
+  jpeg_quality: 90             # camera frames travel JPEG-encoded
 
 logging:
   run_dir: runs                # episode records and Rerun recordings go under here

@@ -68,6 +68,10 @@ class ChunkTimes:
     step_done_ns: list[int] = field(default_factory=list)
     urgent_release_ns: int = 0
     tail_release_ns: int = 0
+    # remote inference only: when the observation left, when the first part came back, the link's share
+    send_ns: int = 0
+    first_byte_ns: int = 0
+    network_ns: int = 0
 
 
 @dataclass

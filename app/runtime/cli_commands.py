@@ -31,7 +31,7 @@ def run_episode_command(cfg: Config, args) -> int:
         import torch
 
         torch.set_num_threads(cfg.policy.torch_threads)
-    if not args.sleeping_policy:
+    if not args.sleeping_policy and not cfg.policy.remote:
         from app.policy.loading import load_policy
 
         loaded = load_policy(cfg.policy)

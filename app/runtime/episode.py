@@ -26,6 +26,7 @@ from app.config import Config, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
 from app.logging.recorder import EpisodeRecorder
+from app.policy.engine import InferenceError
 from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop
 from app.runtime.timeline import ChunkTiming, compute_figures
@@ -56,6 +57,7 @@ class EpisodeResult:
     recording: str | None
     servo_period_ms: dict
     dropped_log_records: int
+    network_ms: float
     per_chunk: list = field(default_factory=list)
 
     def to_json(self) -> str:
@@ -249,7 +251,11 @@ class EpisodeRunner:
                         left = loop.current_left_over()
                         kwargs = {"inference_delay": math.ceil((last_latency_s or 0.0) / t_act),
                                   "prev_chunk_left_over": _as_tensor(left)}  # fmt: skip
-                    handle = self.engine.start_chunk(obs, **kwargs)
+                    try:
+                        handle = self.engine.start_chunk(obs, **kwargs)
+                    except InferenceError as exc:  # e.g. the remote link is down
+                        loop.request_stop(f"inference: {exc}", fault=True)
+                        break
                     handle.times.start_ns = request_ns
                     inflight = (handle, request_ns, len(loop.executed), q_ref)
                     if cfg.uad.mode != "rtc" or not timings:
@@ -286,7 +292,7 @@ class EpisodeRunner:
             recording=str(recorder.path) if recorder else None,
             servo_period_ms={"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
                              "max": float(periods.max())},
-            dropped_log_records=recorder.dropped if recorder else 0,
+            dropped_log_records=recorder.dropped if recorder else 0, network_ms=figures.network_ms,
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
         )  # fmt: skip
         (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
@@ -304,7 +310,7 @@ class EpisodeRunner:
     def _timing(handle, request_ns: int) -> ChunkTiming:
         t = handle.times
         return ChunkTiming(handle.chunk_id, request_ns, t.prefix_done_ns, t.urgent_release_ns, t.tail_release_ns,
-                           handle.num_urgent, list(t.step_done_ns))  # fmt: skip
+                           handle.num_urgent, list(t.step_done_ns), t.network_ns)  # fmt: skip
 
     @staticmethod
     def _record_release(recorder, handle) -> None:

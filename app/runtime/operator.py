@@ -143,7 +143,8 @@ def _episode_record(task: Task, index: int, result, label, note) -> dict:
         "parameters": result.parameters, "instruction": task.instruction, "label": label, "note": note,
         "started_at": result.started_at, "duration_s": result.duration_s, "chunks": result.chunks,
         "executed_actions": result.executed_actions, "aal_ms": result.aal_ms, "dbl_ms": result.dbl_ms,
-        "wait_ms": result.wait_ms, "stop_reason": result.stop_reason, "faulted": result.faulted,
+        "wait_ms": result.wait_ms, "network_ms": result.network_ms, "stop_reason": result.stop_reason,
+        "faulted": result.faulted,
         "warmup": result.warmup, "recording": result.recording,
     }  # fmt: skip
 
@@ -182,9 +183,9 @@ def run_task_command(args) -> int:
         import torch
 
         torch.set_num_threads(cfg.policy.torch_threads)
-    if not args.sleeping_policy:
-        from app.policy.loading import load_policy, resolve
+    from app.policy.loading import load_policy, resolve
 
+    if not args.sleeping_policy and not cfg.policy.remote:
         loaded = load_policy(cfg.policy)
     base = Path(args.runs_dir) if args.runs_dir else (REPO_ROOT / cfg.logging.run_dir)
     base.mkdir(parents=True, exist_ok=True)

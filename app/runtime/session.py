@@ -88,6 +88,13 @@ def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None 
     from app.runtime.sleeping_engine import SleepingEngine
 
     u = cfg.uad
+    if cfg.policy.remote:
+        from app.remote.client import RemoteEngine
+
+        engine = RemoteEngine(cfg).connect()
+        return engine, {"mode": u.mode, "remote": cfg.policy.remote, "num_urgent": "server", "policy": "remote",
+                        "chunk_size": cfg.policy.chunk_size, "executed_actions": cfg.policy.executed_actions,
+                        "action_rate_hz": cfg.policy.action_rate_hz}  # fmt: skip
     num_urgent = None
     if u.mode == "uad":
         if sleeping is not None and u.num_urgent == "auto":
@@ -124,6 +131,7 @@ class SimWorld:
         self.cfg = cfg
         self.mock = MockProcess(MockSettings(firmware=cfg.robot.firmware,
                                              initial_joints_rad=tuple(cfg.robot.home_joints_rad)))  # fmt: skip
+
     def __enter__(self) -> SimWorld:
         self.mock.start()
         return self
@@ -162,7 +170,10 @@ class SimWorld:
 def summarize(result, out=print) -> None:
     out(f"episode {result.episode_id} ({result.mode}, {result.parameters.get('num_urgent', 0)} urgent): "
         f"{result.chunks} chunks, {result.executed_actions} actions in {result.duration_s:.1f} s")  # fmt: skip
-    out(f"  AAL {result.aal_ms:.2f} ms   DBL {result.dbl_ms:.2f} ms per chunk   waits {result.wait_ms:.1f} ms")
+    out(
+        f"  AAL {result.aal_ms:.2f} ms   DBL {result.dbl_ms:.2f} ms per chunk   waits {result.wait_ms:.1f} ms"
+        + (f"   link {result.network_ms:.2f} ms per chunk" if result.network_ms else "")
+    )
     out(f"  servo period p50 {result.servo_period_ms['p50']:.2f} ms  p99 {result.servo_period_ms['p99']:.2f} ms  "
         f"max {result.servo_period_ms['max']:.2f} ms")  # fmt: skip
     out(f"  stop: {result.stop_reason} ({'at rest' if result.stopped_at_rest else 'NOT at rest'})")

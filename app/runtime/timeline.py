@@ -27,6 +27,7 @@ class ChunkTiming:
     tail_release_ns: int
     num_urgent: int
     step_done_ns: list[int] = field(default_factory=list)
+    network_ns: int = 0  # remote inference: the link's share of the chunk's latency
 
 
 @dataclass
@@ -47,6 +48,7 @@ class ChunkFigures:
     t_vlm_ms: float
     t_d_ms: float  # mean expert step (0 when the steps were not timed, e.g. RTC)
     actions: int
+    network_ms: float = 0.0
 
 
 @dataclass
@@ -57,6 +59,7 @@ class EpisodeFigures:
     hidden_ms: float  # total
     actions: int
     chunks: list[ChunkFigures]
+    network_ms: float = 0.0  # mean per chunk
 
 
 def due_times(executed: list[ExecutedAction], start_ns: int, action_period_ns: int) -> list[int]:
@@ -94,6 +97,7 @@ def compute_figures(
                 if chunk.step_done_ns
                 else 0.0,
                 actions=len(mine),
+                network_ms=chunk.network_ns / 1e6,
             )
         )
     total_wait = sum(w1 - w0 for w0, w1 in waits)
@@ -104,6 +108,7 @@ def compute_figures(
         hidden_ms=sum(c.hidden_ms for c in per_chunk),
         actions=len(executed),
         chunks=per_chunk,
+        network_ms=sum(c.network_ms for c in per_chunk) / len(per_chunk) if per_chunk else 0.0,
     )
 
 

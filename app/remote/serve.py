@@ -1,0 +1,44 @@
+"""`nova-uad serve`: load once, serve until Ctrl-C."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import threading
+
+from app.config import Config
+from app.errors import UserError
+
+
+def serve_command(cfg: Config, args) -> int:
+    import torch
+
+    from app.policy.loading import load_policy
+    from app.remote.server import start_server
+    from app.runtime.session import build_engine
+
+    if cfg.policy.remote:
+        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, remote=None))  # this is the host
+    if cfg.policy.torch_threads:
+        torch.set_num_threads(cfg.policy.torch_threads)
+    loaded = load_policy(cfg.policy)
+    engine, parameters = build_engine(cfg, loaded)
+    try:
+        server, port = start_server(cfg, engine, args.bind)
+    except (OSError, RuntimeError) as exc:
+        engine.close()
+        raise UserError(f"serve: {exc}") from None
+    host = (args.bind or cfg.remote.bind).rsplit(":", 1)[0]
+    auth = "token required" if os.environ.get(cfg.remote.token_env) else f"no token (set {cfg.remote.token_env})"
+    tls = "TLS" if cfg.remote.tls_cert else "no TLS"
+    print(f"serving {cfg.policy.checkpoint_dir} ({parameters['mode']}, U={parameters.get('num_urgent')}) on "
+          f"{host}:{port}, {auth}, {tls}", flush=True)  # fmt: skip
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    done.wait()
+    server.stop(grace=2).wait()
+    engine.close()
+    print("server stopped", flush=True)
+    return 0

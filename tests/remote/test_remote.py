@@ -1,0 +1,143 @@
+"""Remote inference over 127.0.0.1: streaming release, equality with local, link delay, refusals, link loss."""
+
+import threading
+
+import grpc
+import numpy as np
+import pytest
+
+from app.config import CONFIG_DIR
+from app.policy.engine import EngineSettings, InferenceEngine
+from app.remote.client import RemoteEngine, observation_message
+from app.remote.server import decode_observation, noise_from_seed, start_server
+from tests.policy.conftest import observation
+from tests.remote.conftest import DelayProxy, client_cfg
+
+
+def test_urgent_actions_arrive_before_the_tail_is_computed(remote_cfg, loaded, server):
+    address, engine = server
+    gate, held = threading.Event(), threading.Event()
+    calls = {"n": 0}
+
+    def hold_tail(*_):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the tail's first expert pass on the server
+            held.set()
+            gate.wait(30)
+
+    hook = loaded.policy.model.paligemma_with_expert.gemma_expert.model.norm.register_forward_hook(hold_tail)
+    client = RemoteEngine(client_cfg(remote_cfg, address)).connect()
+    try:
+        handle = client.start_chunk(observation(), noise_seed=5)
+        urgent = handle.wait_urgent(timeout=30)
+        assert held.wait(10) and not handle.done and urgent.shape == (3, 7)
+        gate.set()
+        chunk = handle.wait_all(timeout=30)
+        np.testing.assert_array_equal(chunk[:3], urgent)
+        t = handle.times
+        assert t.send_ns < t.first_byte_ns == t.urgent_release_ns < t.tail_release_ns
+    finally:
+        gate.set()
+        hook.remove()
+        client.close()
+
+
+def test_remote_actions_equal_a_local_run_on_the_same_decoded_frames(remote_cfg, loaded, server):
+    address, _ = server
+    obs = observation(3)
+    client = RemoteEngine(client_cfg(remote_cfg, address)).connect()
+    try:
+        remote_chunk = client.start_chunk(obs, noise_seed=11).wait_all(timeout=30)
+    finally:
+        client.close()
+    decoded = decode_observation(observation_message(obs, 0, remote_cfg.remote.jpeg_quality), remote_cfg)
+    local = InferenceEngine(loaded, EngineSettings.from_config(remote_cfg), remote_cfg.policy.features.action_layout)
+    try:
+        noise = noise_from_seed(11, loaded.policy.config.chunk_size, loaded.policy.config.max_action_dim)
+        local_chunk = local.start_chunk(decoded, noise=noise).wait_all(timeout=30)
+    finally:
+        local.close()
+    np.testing.assert_allclose(remote_chunk, local_chunk, atol=1e-6)
+
+
+def test_the_link_delay_is_measured_not_hidden(remote_cfg, server):
+    address, _ = server
+    proxy = DelayProxy(address, delay_s=0.02)
+    direct = RemoteEngine(client_cfg(remote_cfg, address)).connect()
+    try:
+        direct.start_chunk(observation()).wait_all(30)  # warm-up
+        h_direct = direct.start_chunk(observation())
+        h_direct.wait_all(30)
+    finally:
+        direct.close()  # ends the session: the next robot connects at once
+    delayed = RemoteEngine(client_cfg(remote_cfg, proxy.address)).connect()
+    try:
+        h_delayed = delayed.start_chunk(observation())
+        h_delayed.wait_all(30)
+    finally:
+        delayed.close()
+        proxy.close()
+    link_direct = h_direct.times.network_ns / 1e6
+    link_delayed = h_delayed.times.network_ns / 1e6
+    assert link_delayed >= 40 * 0.9 and link_delayed > link_direct + 30  # the 2 x 20 ms round trip
+    latency = (h_delayed.times.urgent_release_ns - h_delayed.times.start_ns) / 1e6
+    assert latency >= 40  # what the runtime's AAL is computed from
+
+
+@pytest.mark.parametrize("token", [None, "wrong"])
+def test_unauthenticated_clients_are_refused(remote_cfg, loaded, monkeypatch, token):
+    monkeypatch.setenv("NOVA_UAD_TOKEN", "s3cret")
+    engine = InferenceEngine(loaded, EngineSettings.from_config(remote_cfg), remote_cfg.policy.features.action_layout)
+    srv, port = start_server(remote_cfg, engine, "127.0.0.1:0")
+    try:
+        if token is None:
+            monkeypatch.delenv("NOVA_UAD_TOKEN")
+        else:
+            monkeypatch.setenv("NOVA_UAD_TOKEN", token)
+        with pytest.raises(ConnectionError, match="UNAUTHENTICATED: missing or wrong token"):
+            RemoteEngine(client_cfg(remote_cfg, f"127.0.0.1:{port}")).connect()
+        monkeypatch.setenv("NOVA_UAD_TOKEN", "s3cret")
+        RemoteEngine(client_cfg(remote_cfg, f"127.0.0.1:{port}")).connect().close()
+    finally:
+        srv.stop(grace=0).wait()
+        engine.close()
+
+
+def test_oversized_messages_and_second_sessions_are_refused(remote_cfg, server):
+    address, _ = server
+    # the client allows large sends, so that it is the server (2 MB limit) that refuses
+    first = RemoteEngine(client_cfg(remote_cfg, address, max_message_bytes=64 * 1024**2)).connect()
+    try:
+        with pytest.raises(ConnectionError, match="FAILED_PRECONDITION: another robot session is active"):
+            RemoteEngine(client_cfg(remote_cfg, address)).connect()
+        big = observation()
+        rng = np.random.default_rng(0)
+        noise = rng.random((3, 1500, 1500), dtype=np.float32)  # incompressible: megabytes of JPEG
+        import torch
+
+        big["observation.images.front"] = torch.from_numpy(noise)
+        handle = first.start_chunk(big)
+        with pytest.raises(Exception, match="RESOURCE_EXHAUSTED"):
+            handle.wait_all(timeout=30)
+    finally:
+        first.close()
+
+
+def test_garbage_frames_are_refused_with_a_reason(remote_cfg, server):
+    address, _ = server
+    from app.remote import uad_pb2, uad_pb2_grpc
+    from app.remote.server import SESSION_KEY
+
+    stub = uad_pb2_grpc.UADInferenceStub(grpc.insecure_channel(address))
+    msg = uad_pb2.Observation(frames=[uad_pb2.Frame(key="front", jpeg=b"not a jpeg"),
+                                      uad_pb2.Frame(key="wrist", jpeg=b"x")], state=[0.0] * 7)  # fmt: skip
+    with pytest.raises(grpc.RpcError) as exc:
+        list(stub.Infer(msg, metadata=[(SESSION_KEY, "s")]))
+    assert exc.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "not a JPEG" in exc.value.details()
+
+
+def test_config_names_the_remote_settings():
+    from app.config import load_config
+
+    cfg = load_config(CONFIG_DIR / "sim.yaml", ["policy.remote=127.0.0.1:50051"])
+    assert cfg.policy.remote == "127.0.0.1:50051" and cfg.remote.bind == "127.0.0.1:50051"
