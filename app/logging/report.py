@@ -56,6 +56,7 @@ class Row:
     aal_ci: tuple[float, float]
     dbl_ms: float
     dbl_ci: tuple[float, float]
+    network_ms: float = math.nan  # remote inference: the link's share per chunk
     speedup: float = math.nan
     success_change: float = math.nan
 
@@ -66,12 +67,14 @@ def _row(task: str, mode: str, records: list[dict]) -> Row:
     timed = [r for r in records if not r.get("warmup") and r.get("label") != "discard"]
     aal = [r["aal_ms"] for r in timed]
     dbl = [r["dbl_ms"] for r in timed]
+    net = [r["network_ms"] for r in timed if r.get("network_ms")]
     return Row(
         task=task, mode=mode, labelled=len(labelled), successes=successes,
         success_rate=successes / len(labelled) if labelled else math.nan,
         success_ci=wilson_interval(successes, len(labelled)), latency_episodes=len(timed),
         aal_ms=float(np.mean(aal)) if aal else math.nan, aal_ci=bootstrap_mean_interval(aal),
         dbl_ms=float(np.mean(dbl)) if dbl else math.nan, dbl_ci=bootstrap_mean_interval(dbl),
+        network_ms=float(np.mean(net)) if net else math.nan,
     )  # fmt: skip
 
 
@@ -103,7 +106,7 @@ def _ci(ci: tuple[float, float], pct: bool = False) -> str:
 
 
 HEADER = ["task", "mode", "n", "success", "success 95% CI", "AAL ms", "AAL 95% CI", "DBL ms", "DBL 95% CI",
-          "speedup", "success change"]  # fmt: skip
+          "link ms", "speedup", "success change"]  # fmt: skip
 
 
 def _cells(r: Row) -> list[str]:
@@ -112,7 +115,8 @@ def _cells(r: Row) -> list[str]:
 
     change = "-" if math.isnan(r.success_change) else f"{100 * r.success_change:+.0f} pt"
     return [r.task, r.mode, str(r.labelled), _pct(r.success_rate), _ci(r.success_ci, pct=True), num(r.aal_ms),
-            _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.speedup, "{:.2f}x"), change]  # fmt: skip
+            _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.network_ms), num(r.speedup, "{:.2f}x"),
+            change]  # fmt: skip
 
 
 def as_table(rows: list[Row]) -> str:
@@ -134,10 +138,11 @@ def as_csv(rows: list[Row]) -> str:
     out = io.StringIO()
     w = csv.writer(out)
     w.writerow(["task", "mode", "labelled", "successes", "success_rate", "success_lo", "success_hi", "latency_episodes",
-                "aal_ms", "aal_lo", "aal_hi", "dbl_ms", "dbl_lo", "dbl_hi", "speedup", "success_change"])  # fmt: skip
+                "aal_ms", "aal_lo", "aal_hi", "dbl_ms", "dbl_lo", "dbl_hi", "network_ms", "speedup",
+                "success_change"])  # fmt: skip
     for r in rows:
         w.writerow([r.task, r.mode, r.labelled, r.successes, r.success_rate, *r.success_ci, r.latency_episodes,
-                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.speedup, r.success_change])  # fmt: skip
+                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.network_ms, r.speedup, r.success_change])  # fmt: skip
     return out.getvalue()
 
 
