@@ -20,6 +20,7 @@ from app.policy.loading import load_policy
 from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
 from app.remote.proxy import DelayProxy
 from app.remote.server import start_server
+from app.runtime.bench import whole_chunks
 from app.runtime.episode import EpisodeRunner, connect_hardware
 from app.runtime.session import SimWorld, build_engine
 
@@ -38,9 +39,8 @@ def _episode(cfg: Config, loaded, seconds: float, runs: Path):
         finally:
             engine.close()
             hw.close()
-    full = [c for c in result.per_chunk if c["actions"] == run_cfg.policy.executed_actions] or result.per_chunk
-    aal = sum(c["wait_ms"] for c in full) / max(1, sum(c["actions"] for c in full))
-    return {"aal_ms": aal, "dbl_ms": float(np.mean([c["dbl_ms"] for c in full])),
+    full, aal, dbl = whole_chunks(result, run_cfg.policy.executed_actions)
+    return {"aal_ms": aal, "dbl_ms": dbl,
             "network_ms": float(np.mean([c["network_ms"] for c in full])), "chunks": len(full),
             "encode_send_ms": float(np.median(encode)) / 1e6 if encode else 0.0}  # fmt: skip
 

@@ -25,6 +25,15 @@ MODES = (("vanilla", {"uad.mode": "vanilla"}), ("n1", {"uad.mode": "n1"}), ("rtc
          ("uad", {"uad.mode": "uad"}))  # fmt: skip
 
 
+def whole_chunks(result, executed_actions: int) -> tuple[list[dict], float, float]:
+    """(complete chunks, AAL, DBL) of an episode: one cut by its time limit mid-chunk would spread that
+    chunk's wait over fewer actions and bias the figures."""
+    chunks = [c for c in result.per_chunk if c["actions"] == executed_actions] or result.per_chunk
+    aal = sum(c["wait_ms"] for c in chunks) / max(1, sum(c["actions"] for c in chunks))
+    dbl = float(np.mean([c["dbl_ms"] for c in chunks])) if chunks else 0.0
+    return chunks, aal, dbl
+
+
 def _with(cfg: Config, sets: dict) -> Config:
     uad = dataclasses.replace(cfg.uad, mode=sets["uad.mode"])
     return dataclasses.replace(cfg, uad=uad)
@@ -63,12 +72,7 @@ def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping=(0.130,
                 finally:
                     engine.close()
                     hw.close()
-            chunks = [
-                c for c in result.per_chunk if c["actions"] == run_cfg.policy.executed_actions
-            ] or result.per_chunk
-            # Whole chunks only: an episode cut by its time limit mid-chunk spreads one chunk's wait over fewer actions.
-            aal = sum(c["wait_ms"] for c in chunks) / max(1, sum(c["actions"] for c in chunks))
-            dbl = float(np.mean([c["dbl_ms"] for c in chunks])) if chunks else 0.0
+            chunks, aal, dbl = whole_chunks(result, run_cfg.policy.executed_actions)
             row = {
                 "mode": name, "aal_ms": aal, "dbl_ms": dbl, "chunks": len(chunks),
                 "stop_reason": result.stop_reason, "num_urgent": params["num_urgent"],
