@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
-from app.errors import UserError
+from app.errors import MotionStopped, UserError
 from drivers.dobot.protocol import DobotError
 
 
@@ -376,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, UserError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except MotionStopped as exc:
+        print(f"error: motion stopped: {exc}", file=sys.stderr)
+        return 4
     except (ConnectionError, TimeoutError, DobotError) as exc:  # the robot, a camera or the mock refused
         print(f"error: {exc}", file=sys.stderr)
         return 3

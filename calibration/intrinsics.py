@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from app.errors import UserError
 from calibration.board import Board, detect, sharpness
 
 MIN_VIEWS = 8
@@ -15,7 +16,7 @@ DUPLICATE_PX = 8.0  # mean corner displacement below which two views add nothing
 OUTLIER_FACTOR = 3.0  # a view with more than 3x the median reprojection error is dropped once
 
 
-class CalibrationError(RuntimeError):
+class CalibrationError(UserError, RuntimeError):
     """Not enough good views, a degenerate set, or a result above the quality threshold."""
 
 

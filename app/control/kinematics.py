@@ -10,12 +10,13 @@ import numpy as np
 import pinocchio as pin
 
 from app.config import URDF_PATH, ToolOffset
+from app.errors import MotionStopped
 
 FLANGE_FRAME = "Link6"
 TOOL_FRAME = "tool"
 
 
-class IKError(RuntimeError):
+class IKError(MotionStopped):
     """No joint solution reaches the target; carries the residual of the best attempt."""
 
     def __init__(self, message: str, position_error_m: float, rotation_error_rad: float):

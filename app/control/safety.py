@@ -14,12 +14,13 @@ import numpy as np
 
 from app.config import Config
 from app.control.kinematics import Nova2Kinematics
+from app.errors import MotionStopped
 
 # Finite differences of a Ruckig-sampled trajectory exceed the continuous bound by rounding only.
 STEP_TOLERANCE = 1.0 + 1e-6
 
 
-class SafetyViolation(RuntimeError):
+class SafetyViolation(MotionStopped):
     """A command that must not be sent; the message says which limit and by how much."""
 
 
