@@ -19,13 +19,12 @@ import numpy as np
 import torch
 
 from app.config import Config
-from app.policy.loading import LoadedPolicy, load_policy
+from app.policy.loading import LoadedPolicy, apply_torch_threads, load_policy
 from app.policy.uad import ChunkTimes, UADSchedule, sample_chunk
 
 
 def bench_policy(cfg: Config, checkpoint: str | None, tokenizer: str | None, full_size: bool) -> LoadedPolicy:
-    if cfg.policy.torch_threads:
-        torch.set_num_threads(cfg.policy.torch_threads)
+    apply_torch_threads(cfg.policy)
     if full_size:
         return _full_size_policy(cfg)
     if checkpoint:

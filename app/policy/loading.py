@@ -94,12 +94,19 @@ def check_feature_mapping(checkpoint_config, policy_cfg: PolicyConfig, config_pa
         )
 
 
+def apply_torch_threads(policy_cfg: PolicyConfig) -> None:
+    """policy.torch_threads (0: torch's default), set where the policy is built, once for every caller."""
+    if policy_cfg.torch_threads:
+        torch.set_num_threads(policy_cfg.torch_threads)
+
+
 def load_policy(policy_cfg: PolicyConfig) -> LoadedPolicy:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
+    apply_torch_threads(policy_cfg)
     ckpt = resolve(policy_cfg.checkpoint_dir)
     if not ckpt.is_dir():
         raise PolicyLoadError(

@@ -46,9 +46,6 @@ def _episode(cfg: Config, loaded, seconds: float, runs: Path):
 
 
 def run_remote_bench(cfg: Config, seconds: float) -> dict:
-    import torch
-
-    torch.set_num_threads(max(1, cfg.policy.torch_threads))
     with tempfile.TemporaryDirectory(prefix="nova-uad-remote-") as tmp:
         ckpt = make_tiny_policy(Path(tmp) / "tiny", cfg)
         policy = dataclasses.replace(cfg.policy, checkpoint_dir=str(ckpt), tokenizer_dir=str(ckpt / TOKENIZER_SUBDIR))

@@ -12,16 +12,12 @@ from app.errors import UserError
 
 
 def serve_command(cfg: Config, args) -> int:
-    import torch
-
     from app.policy.loading import load_policy
     from app.remote.server import start_server
     from app.runtime.session import build_engine
 
     if cfg.policy.remote:
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, remote=None))  # this is the host
-    if cfg.policy.torch_threads:
-        torch.set_num_threads(cfg.policy.torch_threads)
     loaded = load_policy(cfg.policy)
     engine, parameters = build_engine(cfg, loaded)
     try:

@@ -27,10 +27,6 @@ def _runs_dir(cfg: Config, override: str | None) -> Path:
 
 def run_episode_command(cfg: Config, args) -> int:
     loaded = None
-    if cfg.policy.torch_threads:
-        import torch
-
-        torch.set_num_threads(cfg.policy.torch_threads)
     if not args.sleeping_policy and not cfg.policy.remote:
         from app.policy.loading import load_policy
 
@@ -54,10 +50,6 @@ def run_episode_command(cfg: Config, args) -> int:
 def run_tune_u_command(cfg: Config, args) -> int:
     from app.policy.loading import load_policy
 
-    if cfg.policy.torch_threads:
-        import torch
-
-        torch.set_num_threads(cfg.policy.torch_threads)
     loaded = load_policy(cfg.policy)
     tuning_cfg = dataclasses.replace(cfg, uad=dataclasses.replace(cfg.uad, mode="uad"))
     result = tune_num_urgent(tuning_cfg, loaded, args.trials)

@@ -179,10 +179,6 @@ def run_task_command(args) -> int:
             raise UserError("instruction not confirmed; nothing was run")
 
     loaded = None
-    if cfg.policy.torch_threads:
-        import torch
-
-        torch.set_num_threads(cfg.policy.torch_threads)
     from app.policy.loading import load_policy, resolve
 
     if not args.sleeping_policy and not cfg.policy.remote:
