@@ -66,6 +66,18 @@ class MotionController:
     def hold(self) -> None:
         self.streamer.hold()
 
+    @property
+    def last_command(self) -> np.ndarray | None:
+        """The joints last sent (a fresh array every tick, safe to read from another thread)."""
+        return self._last_command
+
+    def chunk_reference(self, q_measured: np.ndarray) -> np.ndarray:
+        """The chunk-start reference policy.chunk_reference asks for: measured (QActual) or last commanded."""
+        commanded = self._last_command
+        if self.cfg.policy.chunk_reference == "commanded" and commanded is not None:
+            return commanded.copy()
+        return np.asarray(q_measured, dtype=float)
+
     def tick(self) -> np.ndarray:
         """The next joint command, safety-checked; raises SafetyViolation instead of returning a bad one."""
         q = self.streamer.step()

@@ -241,7 +241,8 @@ class EpisodeRunner:
                     if loop.need_chunk.is_set():  # observe at the moment the chunk is due, not before
                         _sleep_until_ns(loop.need_since_ns)
                     try:
-                        obs, q_ref, frames = build_observation(cfg, hw, self.instruction)
+                        obs, q_measured, frames = build_observation(cfg, hw, self.instruction)
+                        q_ref = motion.chunk_reference(q_measured)
                     except (CameraStalled, StaleFeedbackError, ConnectionError) as exc:
                         loop.request_stop(f"observation: {exc}", fault=True)
                         break

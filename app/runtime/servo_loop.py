@@ -62,7 +62,6 @@ class ServoLoop:
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
         self.finished = threading.Event()
-        self.last_command: np.ndarray | None = None
 
     # ---------------------------------------------------------------- other threads' side
     def start(self) -> ServoLoop:
@@ -161,13 +160,11 @@ class ServoLoop:
     def _send(self, q: np.ndarray) -> None:
         r = self.cfg.robot
         self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
-        self.last_command = q
 
     def _run(self) -> None:
         try:
             state = self.arm.state()
             self.motion.reset(state.q_rad)
-            self.last_command = state.q_rad.copy()
             next_action_ns = 0
             waited = True  # the first action starts whenever it is available
             next_tick = time.monotonic()

@@ -137,3 +137,13 @@ def test_move_to_joints_timeout_brakes_to_rest_then_raises():
     assert len(sent) > 3
     speed = np.abs(np.diff(np.array(sent), axis=0)).max(axis=1) / CFG.robot.servo_period_s
     assert speed[-1] < 1e-3 and speed[-1] < speed[len(speed) // 2]  # braked to rest, not cut off at speed
+
+
+def test_chunk_reference_is_measured_or_last_commanded_as_configured():
+    measured = HOME + 0.01
+    for reference, expected in (("measured", measured), ("commanded", HOME)):
+        cfg = load_config(CONFIG_DIR / "sim.yaml", [f"policy.chunk_reference={reference}"])
+        motion = MotionController(cfg, KIN)
+        motion.reset(HOME)
+        motion.tick()  # commands HOME (at rest)
+        assert np.allclose(motion.chunk_reference(measured), expected)
