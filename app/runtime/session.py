@@ -37,21 +37,22 @@ def tune_num_urgent(cfg: Config, loaded, trials: int = 5) -> TuneResult:
     """Measure tail blocking for U = 1..S-1 with the real engine on this device (no arm motion)."""
     obs = _synthetic_observation(cfg)
 
+    engines: dict[int, InferenceEngine] = {}
+
     def sample(u: int) -> ChunkTiming:
-        c = dataclasses.replace(cfg, uad=dataclasses.replace(cfg.uad, mode="uad", num_urgent=u))
-        engine = _engines.setdefault(
-            u, InferenceEngine(loaded, EngineSettings.from_config(c), cfg.policy.features.action_layout)
-        )
+        if u not in engines:  # one engine (and worker thread) per U, closed below
+            c = dataclasses.replace(cfg, uad=dataclasses.replace(cfg.uad, mode="uad", num_urgent=u))
+            engines[u] = InferenceEngine(loaded, EngineSettings.from_config(c), cfg.policy.features.action_layout)
+        engine = engines[u]
         handle = engine.start_chunk(obs)
         handle.wait_all(timeout=60)
         t = handle.times
         return ChunkTiming(handle.chunk_id, t.start_ns, t.prefix_done_ns, t.urgent_release_ns, t.tail_release_ns, u)
 
-    _engines: dict[int, InferenceEngine] = {}
     try:
         return tune_u(sample, cfg.policy.executed_actions, 1.0 / cfg.policy.action_rate_hz, trials)
     finally:
-        for engine in _engines.values():
+        for engine in engines.values():
             engine.close()
 
 
