@@ -34,6 +34,7 @@ from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
 
 MIN_FREE_DISK_BYTES = 512 * 1024**2
+DISK_CHECK_EVERY_S = 1.0
 _FIRST_EPISODE_OF_PROCESS = [True]
 
 
@@ -193,6 +194,7 @@ class EpisodeRunner:
         last_latency_s = None
         t_act = 1.0 / cfg.policy.action_rate_hz
         deadline = time.monotonic() + duration_s
+        next_disk_check = 0.0
 
         def running_aal() -> float:  # for the operator's status line, computed only when shown
             chunks = list(timings)
@@ -210,9 +212,11 @@ class EpisodeRunner:
                 if time.monotonic() >= deadline:
                     loop.request_stop("time limit")
                     break
-                if shutil.disk_usage(self.run_dir).free < MIN_FREE_DISK_BYTES:
-                    loop.request_stop("disk almost full", fault=True)
-                    break
+                if time.monotonic() >= next_disk_check:  # a statvfs a second, not one per 2 ms poll
+                    next_disk_check = time.monotonic() + DISK_CHECK_EVERY_S
+                    if shutil.disk_usage(self.run_dir).free < MIN_FREE_DISK_BYTES:
+                        loop.request_stop("disk almost full", fault=True)
+                        break
                 if inflight is not None:
                     handle, request_ns, executed_at_request, q_ref = inflight
                     if handle.done:

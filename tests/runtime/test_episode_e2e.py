@@ -187,12 +187,11 @@ def test_ik_failure_and_safety_violation_stop_the_arm(tmp_path, monkeypatch):
 
 def test_full_disk_stops_the_episode(tmp_path, monkeypatch):
     real = episode_module.shutil.disk_usage
-    calls = {"n": 0}
+    full_at = time.monotonic() + 1.5
 
     def disk_usage(path):  # the disk fills up after a while
-        calls["n"] += 1
         usage = real(path)
-        return usage if calls["n"] < 200 else type(usage)(usage.total, usage.total - 1, 1)
+        return usage if time.monotonic() < full_at else type(usage)(usage.total, usage.total - 1, 1)
 
     monkeypatch.setattr(episode_module.shutil, "disk_usage", disk_usage)
     result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0)
