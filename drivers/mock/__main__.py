@@ -1,7 +1,10 @@
-"""`python -m drivers.mock`: the same as `nova-uad mock`."""
+"""`python -m drivers.mock`: the same as `nova-uad mock`, without the application's CLI."""
 
+import argparse
 import sys
 
-from app.cli import main
+from drivers.mock.standalone import add_arguments, run
 
-sys.exit(main(["mock", *sys.argv[1:]]))
+parser = argparse.ArgumentParser(prog="python -m drivers.mock", description="the Dobot controller simulator")
+add_arguments(parser)
+sys.exit(run(parser.parse_args()))

@@ -1,16 +1,31 @@
 """A Dobot Nova 2 controller simulator that speaks the real TCP/IP protocol on loopback.
 
-It serves the dashboard port (one client at a time; V4: every command, V3: motion commands on
-their own port) and the real-time feedback port (one 1440-byte packet every 8 ms to every
-client), with the reference's command grammar and error codes, robot modes, the 64-deep motion
-queue with CurrentCommandId, a joint model that honours position and speed limits, and the tool
-pose from :class:`app.control.kinematics.Nova2Kinematics`. Faults are injected through the
-methods under "Fault injection" (the tests call them; ``nova-uad mock`` exposes some as flags).
+An independent model of the controller, built from ../shared/reference/dobot-nova2.md through the
+mock's own tables (:mod:`drivers.mock.nova2_model`); it shares only the feedback packet's byte
+layout with the application. It serves the dashboard port (one client at a time; V4: every
+command, V3: motion commands on their own port) and the real-time feedback port (one 1440-byte
+packet every 8 ms to every client), with the reference's grammar, error codes and robot modes, the
+64-deep motion queue with CurrentCommandId, and a joint model:
+
+- ServoJ targets are followed as the controller's "dynamic following" does: the reference moves
+  linearly to each queued target over its ``t``; the joints follow the reference with a
+  first-order tracking lag under joint speed and acceleration limits (a second-order model), so
+  measured joints lag the commanded ones as on a real arm.
+- A queued ServoJ whose implied joint speed (distance to the previous target over ``t``) exceeds
+  the joint speed limit raises an alarm when it reaches the head of the queue, after its reply:
+  mode 9 in the feedback, the arm brakes to rest, motion is refused until ClearError and
+  EnableRobot. The target is never executed as commanded. ``alarms()`` counts them.
+- Stop(), an alarm, an E-stop or a protective stop brake the joints at the acceleration limit.
+
+The speed and acceleration limits and the tracking lag are the mock's own settings; the reference
+marks the arm's speed limits unverified and gives no acceleration limits, so the defaults in
+:class:`MockSettings` are stand-ins, and nothing in the application reads them. Every command's
+arrival is timestamped (``time.monotonic_ns()`` in the mock's process) for tests and benches.
+Faults are injected through the methods under "Fault injection".
 """
 
 from __future__ import annotations
 
-import math
 import socket
 import threading
 import time
@@ -18,18 +33,20 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 
-from app.config import MIN_SERVO_PERIOD_S, urdf_joint_limits
-from app.control.kinematics import Nova2Kinematics
-from drivers.dobot import protocol as p
+from drivers.dobot.protocol import FEEDBACK_DTYPE
+from drivers.mock import nova2_model as m
 
+PACKET_SIZE = FEEDBACK_DTYPE.itemsize
 QUEUE_DEPTH = 64
 # In an error or E-stop state only these are accepted (reference).
 ALLOWED_IN_ERROR = {"clearerror", "geterrorid", "emergencystop", "stop", "robotmode"}
 MOTION_COMMANDS = {"servoj", "movj"}
 IDLE_AFTER_S = 0.1  # RUNNING falls back to ENABLE this long after the queue empties
 COLLISION_ALARM = 117
+OVERSPEED_ALARM = 25  # the mock's id for "joint speed over limit"; Dobot's own number is not in the reference
+PHYSICS_SUBSTEP_S = 0.002
+ARRIVALS_KEPT = 200_000  # ~25 minutes of ServoJ at 8 ms
 
 
 @dataclass
@@ -41,36 +58,44 @@ class MockSettings:
     firmware: str = "v4.6"
     tcp_mode: bool = True
     feedback_period_s: float = 0.008
-    max_velocity_rad_s: tuple = (3.14,) * 6  # the arm's own speed limit, above the app's
-    initial_joints_rad: tuple = (0.0, 0.0, -math.pi / 2, 0.0, math.pi / 2, 0.0)
+    # The arm's own limits. Unverified: the reference marks Dobot's joint speeds unverified and gives
+    # no acceleration limits; these stand-ins sit above the app's conservative defaults.
+    max_velocity_rad_s: tuple = (3.14,) * 6
+    max_acceleration_rad_s2: tuple = (30.0,) * 6
+    tracking_lag_s: float = 0.01  # first-order lag of the joints behind the controller's reference
+    initial_joints_rad: tuple = (0.0, 0.0, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0)
     powered_on: bool = True
-    joint_limits_rad: list = field(default_factory=urdf_joint_limits)
+    joint_limits_rad: list = field(default_factory=lambda: m.JOINT_LIMITS_RAD.tolist())
 
 
 @dataclass
 class _Motion:
     id: int
     target: np.ndarray
-    duration_s: float
+    duration_s: float  # ServoJ: its t; MovJ: 0 (done on arrival)
     speed_fraction: float = 1.0
     elapsed_s: float = 0.0
+    start: np.ndarray | None = None  # the reference when it reached the head of the queue
 
 
 class MockController:
     def __init__(self, settings: MockSettings | None = None):
         self.settings = settings or MockSettings()
         s = self.settings
-        self.kinematics = Nova2Kinematics()
         self.limits = np.asarray(s.joint_limits_rad, dtype=float)
         self.vmax = np.asarray(s.max_velocity_rad_s, dtype=float)
+        self.amax = np.asarray(s.max_acceleration_rad_s2, dtype=float)
         self._lock = threading.RLock()
         self.q = np.asarray(s.initial_joints_rad, dtype=float).copy()
         self.qd = np.zeros(6)
-        self.q_target = self.q.copy()
-        self.mode = p.MODE_DISABLED if s.powered_on else p.MODE_POWEROFF
+        self.reference = self.q.copy()  # the controller's interpolated target (QTarget)
+        self.braking = False
+        self.mode = m.DISABLED if s.powered_on else m.POWEROFF
         self.error_ids: list[int] = []
         self.estop = False
+        self.protective_stop = False
         self.collision = False
+        self.buttons = dict.fromkeys(m.BUTTONS, 0)
         self.enabled_load: tuple = ()
         self.tool_do: dict[int, int] = {}
         self.speed_factor = 100
@@ -78,6 +103,8 @@ class MockController:
         self.next_command_id = 0
         self.current_command_id = 0
         self.commands_received: list[str] = []
+        self._arrivals: deque[tuple[int, str]] = deque(maxlen=ARRIVALS_KEPT)
+        self._alarms: list[dict] = []
         self._idle_since: float | None = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -88,9 +115,13 @@ class MockController:
         self._stall_feedback = False
         self._corrupt_packets = 0
         self._truncate_packets = 0
+        self._wrong_size_packets = 0
         self._reply_delay_s = 0.0
+        self._duplicate_replies = 0
         self._queue_full = False
         self._queue_lag = False
+        self._not_running = False
+        self._down_until = 0.0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> MockController:
@@ -146,16 +177,30 @@ class MockController:
     def motion_port(self) -> int:
         return self._servers["motion"].getsockname()[1] if "motion" in self._servers else 0
 
+    # ---------------------------------------------------------------- what tests and benches read
     def snapshot(self, commands: int = 50) -> dict:
-        """What the tests look at: mode, joints, speed and the last commands received."""
+        """Mode, joints, reference, speed, queue, alarms and the last commands received."""
         with self._lock:
             return {
                 "mode": self.mode,
                 "q": self.q.tolist(),
+                "reference": self.reference.tolist(),
                 "speed_rad_s": float(np.abs(self.qd).max()),
                 "queue": len(self.queue),
+                "overspeed_alarms": sum(a["alarm"] == OVERSPEED_ALARM for a in self._alarms),
                 "commands": list(self.commands_received[-commands:]),
             }
+
+    def arrivals(self, name: str = "servoj", since_ns: int = 0) -> list[int]:
+        """Arrival times (monotonic ns, this process) of every command ``name`` received since ``since_ns``."""
+        key = name.lower()
+        with self._lock:
+            return [t for t, n in self._arrivals if n == key and t >= since_ns]
+
+    def alarms(self) -> list[dict]:
+        """Every alarm the mock raised by itself (overspeed), with time, joint and implied speed."""
+        with self._lock:
+            return [dict(a) for a in self._alarms]
 
     # ---------------------------------------------------------------- fault injection
     def drop_dashboard(self) -> None:
@@ -181,8 +226,25 @@ class MockController:
         """The next ``count`` packets are cut short (the client must resynchronise)."""
         self._truncate_packets = count
 
+    def wrong_message_size(self, count: int = 1) -> None:
+        """The next ``count`` packets are 1440 bytes long but say another MessageSize."""
+        self._wrong_size_packets = count
+
     def delay_replies(self, seconds: float) -> None:
         self._reply_delay_s = seconds
+
+    def duplicate_replies(self, count: int = 1) -> None:
+        """The next ``count`` replies are sent twice."""
+        self._duplicate_replies = count
+
+    def send_unsolicited_reply(self, text: str = "0,{},RobotMode();") -> None:
+        """A reply line nobody asked for, on the dashboard connection now."""
+        conn = self._dashboard_clients.get("dashboard")
+        if conn is not None:
+            try:
+                conn.sendall(text.encode("ascii"))
+            except OSError:
+                pass
 
     def set_queue_full(self, full: bool = True) -> None:
         """Every queued motion command is answered -1."""
@@ -192,34 +254,79 @@ class MockController:
         """The queue stops advancing (CurrentCommandId falls behind)."""
         self._queue_lag = lagging
 
+    def set_not_running(self, stuck: bool = True) -> None:
+        """Enabled and without error, but the queue never starts: the mode stays ENABLE, nothing moves."""
+        self._not_running = stuck
+
     def enter_error(self, alarm_id: int = 22) -> None:
         with self._lock:
             self.error_ids.append(alarm_id)
-            self.mode = p.MODE_ERROR
+            self.mode = m.ERROR
             self._halt()
 
     def enter_collision(self) -> None:
         with self._lock:
             self.collision = True
             self.error_ids.append(COLLISION_ALARM)
-            self.mode = p.MODE_COLLISION
+            self.mode = m.COLLISION
             self._halt()
 
     def press_estop(self, pressed: bool = True) -> None:
         with self._lock:
             self.estop = pressed
             if pressed:
-                self.mode = p.MODE_ERROR
+                self.mode = m.ERROR
                 self._halt()
+
+    def set_protective_stop(self, active: bool = True) -> None:
+        """A protective stop (SafetyState bit 1 cleared): the arm brakes and motion is refused while it lasts."""
+        with self._lock:
+            self.protective_stop = active
+            if active:
+                self._halt()
+                if self.mode == m.RUNNING:
+                    self.mode = m.ENABLE
+
+    def set_button(self, name: str, pressed: bool = True) -> None:
+        """An end button (drag, enable, record, reappear, jaw) held or released; the drag button held
+        while the arm is enabled and not in alarm puts it in drag mode, released takes it out."""
+        if name not in self.buttons:
+            raise ValueError(f"unknown button {name!r}; the arm has {', '.join(m.BUTTONS)}")
+        with self._lock:
+            self.buttons[name] = int(pressed)
+            if name != "drag":
+                return
+            if pressed and self.mode in (m.ENABLE, m.RUNNING, m.PAUSE) and not self.estop:
+                self._halt()
+                self.mode = m.BACKDRIVE
+            elif not pressed and self.mode == m.BACKDRIVE:
+                self.mode = m.ENABLE
+
+    def reboot(self, down_s: float = 0.5) -> None:
+        """A controller reboot: every connection dropped, nothing accepted for ``down_s``, then back
+        disabled with command ids from zero and the queue empty."""
+        with self._lock:
+            self._down_until = time.monotonic() + down_s
+            self.queue.clear()
+            self.qd = np.zeros(6)
+            self.reference = self.q.copy()
+            self.braking = False
+            self.mode = m.DISABLED
+            self.error_ids.clear()
+            self.collision = self.estop = self.protective_stop = False
+            self.next_command_id = self.current_command_id = 0
+        self.drop_dashboard()
+        self.drop_feedback()
 
     def set_tcp_mode(self, tcp: bool) -> None:
         self.settings.tcp_mode = tcp
 
     def set_joints(self, q_rad) -> None:
-        """Place the arm (as if moved by hand while disabled)."""
+        """Place the arm (as if moved by hand: disabled or in drag mode)."""
         with self._lock:
             self.q = np.asarray(q_rad, dtype=float).copy()
-            self.q_target = self.q.copy()
+            self.reference = self.q.copy()
+            self.qd = np.zeros(6)
 
     # ---------------------------------------------------------------- dashboard
     def _accept_dashboard(self, name: str) -> None:
@@ -229,8 +336,8 @@ class MockController:
                 conn, _ = srv.accept()
             except (TimeoutError, OSError):
                 continue
-            if self._dashboard_clients.get(name) is not None:
-                _close(conn)  # one client at a time
+            if self._dashboard_clients.get(name) is not None or time.monotonic() < self._down_until:
+                _close(conn)  # one client at a time; nobody while rebooting
                 continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._dashboard_clients[name] = conn
@@ -249,14 +356,17 @@ class MockController:
                     break
                 buffer += data.decode("ascii", errors="replace")
                 while True:
-                    end = _command_end(buffer)
+                    end = m.command_end(buffer)
                     if end < 0:
                         break
                     command, buffer = buffer[: end + 1].strip(), buffer[end + 1 :].lstrip(" ;\r\n")
-                    reply = self.handle(command, port=name)
+                    reply = self.handle(command, port=name).encode("ascii")
                     if self._reply_delay_s:
                         time.sleep(self._reply_delay_s)
-                    conn.sendall(reply.encode("ascii"))
+                    if self._duplicate_replies > 0:
+                        self._duplicate_replies -= 1
+                        reply += reply
+                    conn.sendall(reply)
         except OSError:
             pass
         finally:
@@ -266,262 +376,303 @@ class MockController:
 
     def handle(self, command: str, port: str = "dashboard") -> str:
         """The reply text to one command."""
+        arrived = time.monotonic_ns()
         if not self.settings.tcp_mode:
-            return p.NOT_TCP_MODE_TEXT
-        self.commands_received.append(command)
-        del self.commands_received[:-1000]  # bounded: a long stream keeps only the recent history
+            return m.NOT_TCP_MODE_TEXT
         try:
-            name, args, kwargs = p.parse_command(command)
-        except p.ProtocolError:
-            return f"-10000,{{}},{command};"
+            name, args, kwargs = m.split_command(command)
+        except m.MalformedCommand:
+            return f"{m.UNKNOWN_COMMAND},{{}},{command};"
         key = name.lower()
         with self._lock:
+            self._arrivals.append((arrived, key))
+            self.commands_received.append(command)
+            del self.commands_received[:-1000]  # bounded: a long stream keeps only the recent history
             code, values = self._dispatch(key, args, kwargs, port)
         return f"{code},{{{values}}},{command};"
 
     def _dispatch(self, key: str, args: list, kwargs: dict, port: str) -> tuple[int, str]:
         if self.estop and key not in ALLOWED_IN_ERROR:
-            return -3, ""
-        if self.mode in (p.MODE_ERROR, p.MODE_COLLISION) and key not in ALLOWED_IN_ERROR:
-            return -2, ""
+            return m.ESTOP_ACTIVE, ""
+        if self.mode in (m.ERROR, m.COLLISION) and key not in ALLOWED_IN_ERROR:
+            return m.IN_ALARM, ""
         v3 = self.settings.firmware == "v3"
         if key in MOTION_COMMANDS and v3 and port != "motion":
-            return -10000, ""  # V3 takes motion commands on their own port only
+            return m.UNKNOWN_COMMAND, ""  # V3 takes motion commands on their own port only
         handler = getattr(self, f"_cmd_{key}", None)
         if handler is None:
-            return -10000, ""
+            return m.UNKNOWN_COMMAND, ""
         return handler(args, kwargs)
 
     def _cmd_robotmode(self, args, kwargs):
-        return 0, str(self.mode)
+        return m.OK, str(self.mode)
 
     def _cmd_enablerobot(self, args, kwargs):
         if len(args) > 5:
-            return -20000, ""
-        if self.mode == p.MODE_POWEROFF:
-            return -4, ""
-        numbers = _numbers(args)
-        if numbers is None:
-            return -30001, ""
-        self.enabled_load = tuple(numbers)
-        if self.mode in (p.MODE_DISABLED, p.MODE_ENABLE):
-            self.mode = p.MODE_ENABLE
-        return 0, ""
+            return m.WRONG_PARAMETER_COUNT, ""
+        if self.mode == m.POWEROFF:
+            return m.POWERED_OFF, ""
+        values = m.numbers(args)
+        if values is None:
+            return m.REQUIRED_WRONG_TYPE - 1, ""
+        self.enabled_load = tuple(values)
+        if self.mode in (m.DISABLED, m.ENABLE):
+            self.mode = m.ENABLE
+        return m.OK, ""
 
     def _cmd_disablerobot(self, args, kwargs):
         self._halt()
-        self.mode = p.MODE_DISABLED
-        return 0, ""
+        self.mode = m.DISABLED
+        return m.OK, ""
 
     def _cmd_poweron(self, args, kwargs):
-        if self.mode == p.MODE_POWEROFF:
-            self.mode = p.MODE_DISABLED
-        return 0, ""
+        if self.mode == m.POWEROFF:
+            self.mode = m.DISABLED
+        return m.OK, ""
 
     def _cmd_clearerror(self, args, kwargs):
         if self.estop:
-            return -3, ""
+            return m.ESTOP_ACTIVE, ""
         self.error_ids.clear()
         self.collision = False
-        if self.mode in (p.MODE_ERROR, p.MODE_COLLISION):
-            self.mode = p.MODE_DISABLED
-        return 0, ""
+        if self.mode in (m.ERROR, m.COLLISION):
+            self.mode = m.DISABLED
+        return m.OK, ""
 
     def _cmd_geterrorid(self, args, kwargs):
         controller = ",".join(str(i) for i in self.error_ids)
-        return 0, "[[" + controller + "]," + ",".join("[]" for _ in range(6)) + "]"
+        return m.OK, "[[" + controller + "]," + ",".join("[]" for _ in range(6)) + "]"
 
     def _cmd_emergencystop(self, args, kwargs):
         if len(args) != 1 or args[0] not in ("0", "1"):
-            return -40001 if len(args) == 1 else -20000, ""
-        pressed = args[0] == "1"
-        self.estop = pressed
-        if pressed:
+            return (m.REQUIRED_OUT_OF_RANGE - 1) if len(args) == 1 else m.WRONG_PARAMETER_COUNT, ""
+        self.estop = args[0] == "1"
+        if self.estop:
             self._halt()
-            self.mode = p.MODE_ERROR
-        return 0, ""
+            self.mode = m.ERROR
+        return m.OK, ""
 
     def _cmd_stop(self, args, kwargs):
         self._halt()
-        if self.mode in (p.MODE_RUNNING, p.MODE_PAUSE):
-            self.mode = p.MODE_ENABLE
-        return 0, ""
+        if self.mode in (m.RUNNING, m.PAUSE):
+            self.mode = m.ENABLE
+        return m.OK, ""
 
     def _cmd_pause(self, args, kwargs):
-        if self.mode == p.MODE_RUNNING:
-            self.mode = p.MODE_PAUSE
-        return 0, ""
+        if self.mode == m.RUNNING:
+            self.mode = m.PAUSE
+        return m.OK, ""
 
     def _cmd_continue(self, args, kwargs):
-        if self.mode == p.MODE_PAUSE:
-            self.mode = p.MODE_RUNNING
-        return 0, ""
+        if self.mode == m.PAUSE:
+            self.mode = m.RUNNING
+        return m.OK, ""
 
     def _cmd_speedfactor(self, args, kwargs):
         if len(args) != 1:
-            return -20000, ""
-        n = _numbers(args)
+            return m.WRONG_PARAMETER_COUNT, ""
+        n = m.numbers(args)
         if n is None:
-            return -30001, ""
+            return m.REQUIRED_WRONG_TYPE - 1, ""
         if not 1 <= n[0] <= 100:
-            return -40001, ""
+            return m.REQUIRED_OUT_OF_RANGE - 1, ""
         self.speed_factor = int(n[0])
-        return 0, ""
+        return m.OK, ""
 
     def _cmd_getangle(self, args, kwargs):
-        return 0, ",".join(f"{math.degrees(v):.4f}" for v in self.q)
+        return m.OK, ",".join(f"{np.degrees(v):.4f}" for v in self.q)
 
     def _cmd_getpose(self, args, kwargs):
-        return 0, ",".join(f"{v:.4f}" for v in self._tool_vector(self.q))
+        return m.OK, ",".join(f"{v:.4f}" for v in m.tool_vector(self.q))
 
     def _cmd_getcurrentcommandid(self, args, kwargs):
-        return 0, str(self.current_command_id)
+        return m.OK, str(self.current_command_id)
 
     def _cmd_tooldo(self, args, kwargs):
         if len(args) != 2:
-            return -20000, ""
-        n = _numbers(args)
+            return m.WRONG_PARAMETER_COUNT, ""
+        n = m.numbers(args)
         if n is None:
-            return -30001, ""
-        if n[0] not in (1, 2) or n[1] not in (0, 1):
-            return -40001 if n[0] not in (1, 2) else -40002, ""
+            return m.REQUIRED_WRONG_TYPE - 1, ""
+        if n[0] not in (1, 2):
+            return m.REQUIRED_OUT_OF_RANGE - 1, ""
+        if n[1] not in (0, 1):
+            return m.REQUIRED_OUT_OF_RANGE - 2, ""
         self.tool_do[int(n[0])] = int(n[1])
-        return 0, ""
+        return m.OK, ""
 
     _cmd_tooldoinstant = _cmd_tooldo
 
     def _cmd_startdrag(self, args, kwargs):
-        if self.mode != p.MODE_ENABLE:
-            return -1, ""
-        self.mode = p.MODE_BACKDRIVE
-        return 0, ""
+        if self.mode != m.ENABLE:
+            return m.FAILED, ""
+        self.mode = m.BACKDRIVE
+        return m.OK, ""
 
     def _cmd_stopdrag(self, args, kwargs):
-        if self.mode == p.MODE_BACKDRIVE:
-            self.mode = p.MODE_ENABLE
-        return 0, ""
+        if self.mode == m.BACKDRIVE:
+            self.mode = m.ENABLE
+        return m.OK, ""
 
     def _cmd_servoj(self, args, kwargs):
         if len(args) != 6:
-            return -20000, ""
-        q_deg = _numbers(args)
+            return m.WRONG_PARAMETER_COUNT, ""
+        q_deg = m.numbers(args)
         if q_deg is None:
-            bad = next(i for i, a in enumerate(args) if _numbers([a]) is None)
-            return -30001 - bad, ""
-        v3 = self.settings.firmware == "v3"
-        ahead_key = "lookahead_time" if v3 else "aheadtime"
-        optional = [("t", 0.1, MIN_SERVO_PERIOD_S[self.settings.firmware], 3600.0), (ahead_key, 50.0, 20.0, 100.0),
-                    ("gain", 500.0, 200.0, 1000.0)]  # fmt: skip
-        for key in kwargs:
-            if key not in {k for k, *_ in optional}:
-                return -50001, ""
+            bad = next(i for i, a in enumerate(args) if m.numbers([a]) is None)
+            return m.REQUIRED_WRONG_TYPE - 1 - bad, ""
+        fw = self.settings.firmware
+        optional = [("t", 0.1, m.SERVOJ_MIN_T_S[fw], m.SERVOJ_MAX_T_S),
+                    ("lookahead_time" if fw == "v3" else "aheadtime", 50.0, *m.AHEADTIME_RANGE),
+                    ("gain", 500.0, *m.GAIN_RANGE)]  # fmt: skip
+        if any(key not in {k for k, *_ in optional} for key in kwargs):
+            return m.OPTIONAL_WRONG_TYPE - 1, ""
         values = []
         for i, (key, default, lo, hi) in enumerate(optional):
             raw = kwargs.get(key)
-            n = _numbers([raw]) if raw is not None else [default]
+            n = m.numbers([raw]) if raw is not None else [default]
             if n is None:
-                return -50001 - i, ""
+                return m.OPTIONAL_WRONG_TYPE - 1 - i, ""
             if not lo <= n[0] <= hi:
-                return -60001 - i, ""
+                return m.OPTIONAL_OUT_OF_RANGE - 1 - i, ""
             values.append(n[0])
         q = np.radians(q_deg)
         for j in range(6):
             if not self.limits[j, 0] <= q[j] <= self.limits[j, 1]:
-                return -40001 - j, ""
+                return m.REQUIRED_OUT_OF_RANGE - 1 - j, ""
         return self._enqueue(q, duration_s=values[0])
 
     def _cmd_movj(self, args, kwargs):
         joint = kwargs.get("joint")
         if joint is None or args:
-            return -20000, ""
-        q_deg = _numbers(joint.strip("{}").split(","))
+            return m.WRONG_PARAMETER_COUNT, ""
+        q_deg = m.numbers(joint.strip("{}").split(","))
         if q_deg is None or len(q_deg) != 6:
-            return -30001, ""
-        v = _numbers([kwargs.get("v", "50")])
+            return m.REQUIRED_WRONG_TYPE - 1, ""
+        v = m.numbers([kwargs.get("v", "50")])
         if v is None or not 1 <= v[0] <= 100:
-            return -60002, ""
+            return m.OPTIONAL_OUT_OF_RANGE - 2, ""
         q = np.radians(q_deg)
-        for j in range(6):
-            if not self.limits[j, 0] <= q[j] <= self.limits[j, 1]:
-                return -40001, ""
+        if np.any(q < self.limits[:, 0]) or np.any(q > self.limits[:, 1]):
+            return m.REQUIRED_OUT_OF_RANGE - 1, ""
         return self._enqueue(q, duration_s=0.0, speed_fraction=v[0] / 100.0 * self.speed_factor / 100.0)
 
     def _enqueue(self, q: np.ndarray, duration_s: float, speed_fraction: float = 1.0):
-        if self.mode not in (p.MODE_ENABLE, p.MODE_RUNNING, p.MODE_PAUSE):
-            return -1, ""
+        if self.mode not in (m.ENABLE, m.RUNNING, m.PAUSE) or self.protective_stop:
+            return m.FAILED, ""
         if self._queue_full or len(self.queue) >= QUEUE_DEPTH:
-            return -1, ""
+            return m.FAILED, ""
         self.next_command_id += 1
         self.queue.append(_Motion(self.next_command_id, q, duration_s, speed_fraction))
-        if self.mode == p.MODE_ENABLE:
-            self.mode = p.MODE_RUNNING
-        return 0, str(self.next_command_id)
+        if self.mode == m.ENABLE and not self._not_running:
+            self.mode = m.RUNNING
+        return m.OK, str(self.next_command_id)
 
     def _halt(self) -> None:
+        """Drop queued motion and brake the joints to rest at the acceleration limit."""
         self.queue.clear()
-        self.q_target = self.q.copy()
-        self.qd = np.zeros(6)
+        self.braking = True
 
     # ---------------------------------------------------------------- joint model and feedback
+    def _advance_queue(self, h: float) -> None:
+        motion = self.queue[0]
+        if motion.start is None:  # reaches the head of the queue: the controller checks what it implies
+            motion.start = self.reference.copy()
+            if motion.duration_s > 0:
+                speed = np.abs(motion.target - motion.start) / motion.duration_s
+                over = np.flatnonzero(speed > self.vmax + 1e-9)
+                if over.size:
+                    j = int(over[0])
+                    self._alarms.append({"alarm": OVERSPEED_ALARM, "time_ns": time.monotonic_ns(), "joint": j + 1,
+                                         "implied_rad_s": float(speed[j]), "limit_rad_s": float(self.vmax[j])})
+                    self.error_ids.append(OVERSPEED_ALARM)
+                    self.mode = m.ERROR
+                    self._halt()
+                    return
+        motion.elapsed_s += h
+        if motion.duration_s > 0:  # ServoJ: the reference reaches the target when its t has elapsed
+            fraction = min(1.0, motion.elapsed_s / motion.duration_s)
+            self.reference = motion.start + fraction * (motion.target - motion.start)
+            done = fraction >= 1.0 - 1e-9
+        else:  # MovJ: the reference runs to the target at a fraction of the speed limit
+            step = self.vmax * motion.speed_fraction * h
+            self.reference = self.reference + np.clip(motion.target - self.reference, -step, step)
+            done = bool(np.allclose(self.reference, motion.target, atol=1e-9)) and bool(
+                np.allclose(self.q, motion.target, atol=1e-4))
+        if done:
+            self.current_command_id = motion.id
+            self.queue.popleft()
+
+    def _follow(self, h: float) -> None:
+        """The joints: first-order lag behind the reference, speed and acceleration limited."""
+        if self.braking:
+            wanted = np.zeros(6)
+        else:
+            wanted = np.clip((self.reference - self.q) / self.settings.tracking_lag_s, -self.vmax, self.vmax)
+        self.qd = self.qd + np.clip(wanted - self.qd, -self.amax * h, self.amax * h)
+        self.q = np.clip(self.q + self.qd * h, self.limits[:, 0], self.limits[:, 1])
+        if self.braking and not np.any(self.qd):
+            self.braking = False
+            self.reference = self.q.copy()  # at rest where the brake stopped it
+
     def _step(self, dt: float) -> None:
         with self._lock:
-            q_prev = self.q.copy()
-            if self.mode == p.MODE_RUNNING and self.queue and not self._queue_lag:
-                motion = self.queue[0]
-                self.q_target = motion.target
-                motion.elapsed_s += dt
-                limit = self.vmax * motion.speed_fraction * dt
-                remaining_time = max(motion.duration_s - motion.elapsed_s + dt, dt)
-                wanted = (motion.target - self.q) * min(1.0, dt / remaining_time)
-                self.q = np.clip(self.q + np.clip(wanted, -limit, limit), self.limits[:, 0], self.limits[:, 1])
-                if motion.duration_s == 0:  # MovJ: done on arrival
-                    done = bool(np.allclose(self.q, motion.target, atol=1e-9))
-                else:  # ServoJ: done when its t has elapsed
-                    done = motion.elapsed_s >= motion.duration_s - 1e-9
-                if done:
-                    self.current_command_id = motion.id
-                    self.queue.popleft()
-                self._idle_since = None
-            elif self.mode == p.MODE_RUNNING and not self.queue:
+            steps = max(1, round(dt / PHYSICS_SUBSTEP_S))
+            h = dt / steps
+            for _ in range(steps):
+                moving_queue = self.mode == m.RUNNING and self.queue and not self._queue_lag
+                if moving_queue and not self.braking:
+                    self._advance_queue(h)
+                if self.mode in (m.ENABLE, m.RUNNING, m.PAUSE, m.ERROR, m.COLLISION):
+                    self._follow(h)
+                else:  # disabled, powered off or hand-guided: no servo holds the joints
+                    self.qd = np.zeros(6)
+                    self.braking = False
+            if self.mode == m.RUNNING and not self.queue:
                 now = time.monotonic()
                 self._idle_since = self._idle_since or now
                 if now - self._idle_since > IDLE_AFTER_S:
-                    self.mode = p.MODE_ENABLE
-            self.qd = (self.q - q_prev) / dt
-
-    def _tool_vector(self, q: np.ndarray) -> list[float]:
-        pose = self.kinematics.fk(q)
-        rpy = pin.rpy.matrixToRpy(pose.rotation)
-        return [*(pose.translation * 1000.0), *np.degrees(rpy)]
+                    self.mode = m.ENABLE
+            else:
+                self._idle_since = None
 
     def build_packet(self) -> bytes:
         with self._lock:
-            packet = p.empty_packet()
-            now_ms = int(time.time() * 1000)
+            packet = np.zeros(1, dtype=FEEDBACK_DTYPE)
+            packet["MessageSize"] = PACKET_SIZE
+            packet["TestValue"] = m.TEST_VALUE
+            packet["CRRobotType"] = m.NOVA2_ROBOT_TYPE
             packet["RobotMode"] = self.mode
-            packet["TimeStamp"] = now_ms
+            packet["TimeStamp"] = int(time.time() * 1000)
             packet["QActual"] = np.degrees(self.q)
             packet["QDActual"] = np.degrees(self.qd)
-            packet["QTarget"] = np.degrees(self.q_target)
-            packet["ToolVectorActual"] = self._tool_vector(self.q)
-            packet["ErrorStatus"] = int(bool(self.error_ids) or self.mode in (p.MODE_ERROR, p.MODE_COLLISION))
+            packet["QTarget"] = np.degrees(self.reference)
+            packet["ToolVectorActual"] = m.tool_vector(self.q)
+            packet["ErrorStatus"] = int(bool(self.error_ids) or self.mode in (m.ERROR, m.COLLISION))
             packet["CollisionState"] = int(self.collision)
-            packet["EnableStatus"] = int(self.mode in (p.MODE_ENABLE, p.MODE_RUNNING, p.MODE_BACKDRIVE, p.MODE_PAUSE))
-            packet["DragStatus"] = int(self.mode == p.MODE_BACKDRIVE)
-            packet["RunningStatus"] = int(self.mode == p.MODE_RUNNING)
+            packet["EnableStatus"] = int(self.mode in (m.ENABLE, m.RUNNING, m.BACKDRIVE, m.PAUSE))
+            packet["DragStatus"] = int(self.mode == m.BACKDRIVE)
+            packet["RunningStatus"] = int(self.mode == m.RUNNING)
             packet["CurrentCommandId"] = self.current_command_id
             packet["SpeedScaling"] = self.speed_factor
-            safety = 0xFF
+            for name in m.BUTTONS:
+                packet[f"{name.capitalize()}ButtonSignal"] = self.buttons[name]
+            safety = 0xFF  # active-low: every bit set means no stop condition
             if self.estop:
-                safety &= ~(1 << p.SAFETY_ESTOP_BIT)
+                safety &= ~(1 << m.SAFETY_BIT_ESTOP)
+            if self.protective_stop:
+                safety &= ~(1 << m.SAFETY_BIT_PROTECTIVE_STOP)
             packet["SafetyState"] = safety
+            if self._wrong_size_packets > 0:
+                self._wrong_size_packets -= 1
+                packet["MessageSize"] = PACKET_SIZE - 1
             data = bytearray(packet.tobytes())
         if self._corrupt_packets > 0:
             self._corrupt_packets -= 1
             data[48] ^= 0xFF
         if self._truncate_packets > 0:
             self._truncate_packets -= 1
-            data = data[: p.PACKET_SIZE // 2]
+            data = data[: PACKET_SIZE // 2]
         return bytes(data)
 
     def _accept_feedback(self) -> None:
@@ -530,6 +681,9 @@ class MockController:
             try:
                 conn, _ = srv.accept()
             except (TimeoutError, OSError):
+                continue
+            if time.monotonic() < self._down_until:
+                _close(conn)
                 continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._feedback_clients.append(conn)
@@ -554,33 +708,6 @@ class MockController:
                 time.sleep(delay)
             else:
                 next_tick = time.monotonic()  # fell behind (loaded machine): do not burst
-
-
-def _numbers(items) -> list[float] | None:
-    out = []
-    for item in items:
-        try:
-            value = float(str(item).strip())
-        except ValueError:
-            return None
-        if not math.isfinite(value):
-            return None
-        out.append(value)
-    return out
-
-
-def _command_end(text: str) -> int:
-    """Index of the ')' closing a command's first '(' (commands may arrive split or merged)."""
-    depth, opened = 0, False
-    for i, ch in enumerate(text):
-        if ch == "(":
-            depth += 1
-            opened = True
-        elif ch == ")":
-            depth -= 1
-            if opened and depth == 0:
-                return i
-    return -1
 
 
 def _close(conn: socket.socket) -> None:

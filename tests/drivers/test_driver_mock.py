@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from app.control.kinematics import Nova2Kinematics
 from drivers.dobot import protocol as p
 from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
@@ -38,7 +39,7 @@ def test_enable_stream_servoj_and_qactual_follows(arm, mock):
     state = arm.state()
     assert state.mode in (p.MODE_RUNNING, p.MODE_ENABLE) and state.enabled and not state.error
     # the tool pose in the feedback is the kinematics' fk, in metres here
-    assert np.allclose(state.tool_position_m, mock.kinematics.fk(state.q_rad).translation, atol=1e-6)
+    assert np.allclose(state.tool_position_m, Nova2Kinematics().fk(state.q_rad).translation, atol=2e-5)
     assert np.allclose(arm.get_angle(), state.q_rad, atol=1e-5)
     assert mock.commands_received[-1].startswith("GetAngle")
     assert wait_until(lambda: arm.robot_mode() == p.MODE_ENABLE)  # RUNNING ends when the stream stops
