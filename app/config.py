@@ -223,6 +223,19 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class ControllerConfig:
+    """The controller process: the servo loop's own process, with real-time scheduling where granted."""
+
+    # SCHED_FIFO priority asked for (1-99); 0 asks for none. Refused: it runs without and says so.
+    realtime_priority: int = field(default=80, metadata=_check(0, 99))
+    cpu: int | None = None  # pin the controller process to this CPU; null: any
+    # More late ticks in a row than this (a tick later than 1.5 servo periods) is a fault.
+    max_consecutive_overruns: int = field(default=3, metadata=_check(1, 100))
+    # The main process takes a controller whose heartbeat is older than this many servo periods as hung.
+    stall_periods: float = field(default=2.0, metadata=_check(1.0, 1000.0))
+
+
+@dataclass(frozen=True)
 class CameraExtrinsics:
     # wrist: the camera's pose in the tool (flange) frame, eye-in-hand; world: its pose in the base frame.
     mount: Literal["wrist", "world"]
@@ -275,6 +288,7 @@ class Config:
     policy: PolicyConfig = PolicyConfig()
     uad: UADConfig = UADConfig()
     safety: SafetyConfig = SafetyConfig()
+    controller: ControllerConfig = ControllerConfig()
     logging: LoggingConfig = LoggingConfig()
     camera_calibration: dict[str, CameraCalibration] = field(default_factory=dict)
     remote: RemoteConfig = RemoteConfig()

@@ -20,7 +20,6 @@ import numpy as np
 import pinocchio as pin
 
 from app.config import Config, load_config
-from app.control.motion import move_to_joints
 from app.errors import UserError
 from app.runtime.episode import connect_hardware
 from app.runtime.operator import Operator
@@ -77,9 +76,7 @@ def _write(args, cfg: Config, updates: dict, tool: str, residuals: dict) -> int:
 
 
 def _move(cfg, hw, q) -> None:
-    r = cfg.robot
-    move_to_joints(cfg, hw.arm.state().q_rad, q, lambda c: hw.arm.servo_j(c, r.servo_period_s, r.servoj_aheadtime,
-                                                                          r.servoj_gain), hw.kinematics)  # fmt: skip
+    hw.arm.move_to_joints(q)  # slow and limit-checked, in the controller process
     time.sleep(SETTLE_S)
 
 

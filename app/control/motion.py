@@ -23,6 +23,10 @@ from app.control.streamer import ServoStreamer
 SETUP_SPEED_FRACTION = 0.25
 
 
+class MoveInterrupted(SafetyViolation):
+    """A set-up move braked to rest before its goal: a stop request or a watchdog."""
+
+
 def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0) -> ServoStreamer:
     r = cfg.robot
     return ServoStreamer(
@@ -97,10 +101,13 @@ def move_to_joints(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
     tolerance_rad: float = 1e-4,
+    should_stop: Callable[[], str | None] | None = None,
 ) -> np.ndarray:
     """Move slowly from ``q_start`` (measured) to ``q_goal``, sending one checked command per servo period.
 
     The goal must lie inside the joint limits less the safety margin; it is refused, never clamped.
+    ``should_stop`` is asked every period (the controller process's watchdogs and stop request): a
+    reason brakes the move within the limits and raises :class:`MoveInterrupted` with it.
     """
     kinematics = kinematics or Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
     limits = SafetyLimits.from_config(cfg)
@@ -127,6 +134,10 @@ def move_to_joints(
         if clock() - start > timeout_s:
             _brake(streamer, safety, previous, send)
             raise SafetyViolation(f"move_to_joints: goal not reached within {timeout_s} s; stopped")
+        reason = should_stop() if should_stop is not None else None
+        if reason:
+            _brake(streamer, safety, previous, send)
+            raise MoveInterrupted(f"move stopped: {reason}")
         next_tick += period
         delay = next_tick - clock()
         if delay > 0:

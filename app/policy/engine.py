@@ -75,12 +75,27 @@ class ChunkHandle:
         self._all: np.ndarray | None = None
         self._error: BaseException | None = None
         self._cond = threading.Condition()
+        self._listeners: list = []
+
+    def add_listener(self, listener) -> None:
+        """Call ``listener(handle)`` on every release and on failure (now, if something is already there);
+        the controller process's feeder publishes released actions this way, without polling."""
+        with self._cond:
+            self._listeners.append(listener)
+            ready = self._urgent is not None or self._error is not None
+        if ready:
+            listener(self)
 
     # -- worker side
+    def _notify(self) -> None:
+        for listener in list(self._listeners):
+            listener(self)
+
     def _release_urgent(self, actions: np.ndarray) -> None:
         with self._cond:
             self._urgent = actions
             self._cond.notify_all()
+        self._notify()
 
     def _release_all(self, actions: np.ndarray) -> None:
         with self._cond:
@@ -88,11 +103,13 @@ class ChunkHandle:
                 self._urgent = actions[: self.num_urgent]
             self._all = actions
             self._cond.notify_all()
+        self._notify()
 
     def _fail(self, error: BaseException) -> None:
         with self._cond:
             self._error = error
             self._cond.notify_all()
+        self._notify()
 
     # -- consumer side
     def _wait(self, ready, timeout: float | None):

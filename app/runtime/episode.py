@@ -1,7 +1,8 @@
 """One episode: hardware up, threads started, chunks requested as the servo loop needs them.
 
-Threads (one owner each, ../shared/DESIGN.md): a capture thread per camera, the feedback client,
-the inference worker, the servo loop, the gripper and the Rerun logger; this module's
+Roles (one owner each, ../shared/DESIGN.md): the controller process (the arm's connections, the
+servo loop, :mod:`app.runtime.controller_process`); in this process a capture thread per camera,
+the inference worker, the gripper, the Rerun logger and the controller's watcher; this module's
 ``EpisodeRunner.run`` is the conductor. Receding horizon: after S executed actions the next
 observation (newest frames, the arm state at that moment, the instruction) starts the next
 chunk; in ``rtc`` mode the next inference starts while the current chunk still executes.
@@ -27,8 +28,9 @@ from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
 from app.logging.recorder import EpisodeRecorder
 from app.policy.engine import InferenceError
+from app.runtime.controller_process import ControllerProcess, connect_and_enable
 from app.runtime.gripper_worker import GripperWorker
-from app.runtime.servo_loop import ServoLoop
+from app.runtime.servo_loop import ServoLoop, joint_logger
 from app.runtime.timeline import ChunkTiming, compute_figures
 from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
@@ -57,6 +59,7 @@ class EpisodeResult:
     warmup: bool
     recording: str | None
     servo_period_ms: dict
+    controller: dict  # where the servo loop ran, the scheduling it got, its overruns and CPU use
     dropped_log_records: int
     network_ms: float
     per_chunk: list = field(default_factory=list)
@@ -67,7 +70,7 @@ class EpisodeResult:
 
 @dataclass
 class Hardware:
-    arm: NovaArm
+    arm: ControllerProcess | NovaArm  # NovaArm only for `bench servo --servo thread`
     kinematics: Nova2Kinematics
     cameras: dict[str, CameraStream]
     gripper: GripperWorker | None
@@ -86,29 +89,32 @@ class Hardware:
         self.arm.close()
 
 
-def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
+def connect_hardware(cfg: Config, synthetic_factory=None, servo: str = "process") -> Hardware:
     """Connect the arm (enabled with the payload), the cameras and the gripper, as the config says.
 
-    ``synthetic`` cameras are rendered in this process from the arm's feedback, and a gripper on
-    python-can's ``virtual`` interface is simulated in this process too (that bus is in-process), so
-    the sim config works against `nova-uad episode --mock` and a standalone `nova-uad mock` alike.
+    The arm belongs to the controller process (``servo="thread"``: to this process, the baseline
+    of `nova-uad bench servo` only). ``synthetic`` cameras are rendered in this process from the
+    arm's state, and a gripper on python-can's ``virtual`` interface is simulated in this process
+    too (that bus is in-process), so the sim config works against `nova-uad episode --mock` and a
+    standalone `nova-uad mock` alike.
     """
     from drivers.gripper.can_gripper import CanGripper, ToolDoGripper
 
-    arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
-    arm.connect()
-    kinematics = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
-    state = arm.state()
-    if state.error or state.estop:
-        arm.close()
-        raise ConnectionError(f"robot not ready: mode {state.mode_name}{', E-stop active' if state.estop else ''}")
-    arm.enable(cfg.robot.payload.mass_kg, cfg.robot.payload.center_of_mass_m)
-    deadline = time.monotonic() + 2.0
-    while not arm.state().enabled:  # the feedback shows the new mode a packet or two later
-        if time.monotonic() > deadline:
+    if servo == "process":
+        arm = ControllerProcess(cfg).start()
+        try:
+            arm.connect()
+        except BaseException:
             arm.close()
-            raise ConnectionError(f"robot did not enable: mode {arm.state().mode_name}")
-        time.sleep(0.01)
+            raise
+    else:
+        arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
+        try:
+            connect_and_enable(arm, cfg)
+        except BaseException:
+            arm.close()
+            raise
+    kinematics = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
     if synthetic_factory is None and any(c.source == "synthetic" for c in cfg.cameras):
         from app.runtime.session import SimWorld
 
@@ -187,8 +193,11 @@ class EpisodeRunner:
                 f"# {cfg.uad.mode}\n```json\n{params}\n```\n\ninstruction: {self.instruction}\n\n"
                 f"```yaml\n{dump_yaml(cfg)}```"
             )
-        motion = MotionController(cfg, hw.kinematics)
-        loop = ServoLoop(cfg, hw.arm, motion, hw.gripper, recorder).start()
+        if isinstance(hw.arm, ControllerProcess):
+            loop = hw.arm.start_servo(recorder, hw.gripper)
+        else:
+            loop = ServoLoop(cfg, hw.arm, MotionController(cfg, hw.kinematics), hw.gripper, recorder,
+                             joint_logger(recorder) if recorder is not None else None).start()  # fmt: skip
         timings: list[ChunkTiming] = []
         inflight = None  # (handle, request_ns, executed count at request, q_ref)
         last_latency_s = None
@@ -246,7 +255,7 @@ class EpisodeRunner:
                         _sleep_until_ns(loop.need_since_ns)
                     try:
                         obs, q_measured, frames = build_observation(cfg, hw, self.instruction)
-                        q_ref = motion.chunk_reference(q_measured)
+                        q_ref = loop.chunk_reference(q_measured)
                     except (CameraStalled, StaleFeedbackError, ConnectionError) as exc:
                         loop.request_stop(f"observation: {exc}", fault=True)
                         break
@@ -297,13 +306,23 @@ class EpisodeRunner:
             recording=str(recorder.path) if recorder else None,
             servo_period_ms={"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
                              "max": float(periods.max())},
+            controller=self._controller_figures(loop),
             dropped_log_records=recorder.dropped if recorder else 0, network_ms=figures.network_ms,
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
         )  # fmt: skip
         (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
         return result
 
-    def _wants_chunk(self, loop: ServoLoop, timings, last_latency_s, t_act) -> bool:
+    @staticmethod
+    def _controller_figures(loop) -> dict:
+        if isinstance(loop, ServoLoop):
+            return {"process": False, "realtime": "a thread of the main process", "realtime_granted": False,
+                    "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run, "cpu_percent": None}
+        return {"process": True, "realtime": loop.realtime, "realtime_granted": loop.controller.realtime_granted,
+                "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
+                "cpu_percent": round(loop.cpu_percent, 2)}  # fmt: skip
+
+    def _wants_chunk(self, loop, timings, last_latency_s, t_act) -> bool:
         current, left, _ = loop.progress()
         consumed = self._last_offered is None or current == self._last_offered  # nothing offered is still waiting
         if self.cfg.uad.mode != "rtc" or not timings:

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from app.config import REPO_ROOT, Config, dump_yaml, load_config
-from app.control.motion import move_to_joints
 from app.control.safety import SafetyViolation
 from app.errors import UserError
 from app.logging.records import RunDir, checkpoint_identity, code_version
@@ -124,13 +123,8 @@ def preflight(cfg: Config, hw, loaded, run_base: Path, say) -> None:
 
 def move_home(cfg: Config, hw, task: Task) -> None:
     goal = np.asarray(task.home_joints_rad or cfg.robot.home_joints_rad, dtype=float)
-    r = cfg.robot
-
-    def send(q):
-        hw.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
-
     try:
-        move_to_joints(cfg, hw.arm.state().q_rad, goal, send, hw.kinematics)
+        hw.arm.move_to_joints(goal)
     except (SafetyViolation, DobotError, ConnectionError, RuntimeError) as exc:
         with contextlib.suppress(Exception):
             hw.arm.stop()

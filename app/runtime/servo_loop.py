@@ -1,10 +1,18 @@
-"""The servo-rate control thread: executes released actions, holds when none is ready, stops safely.
+"""The servo-rate control loop: executes released actions, holds when none is ready, stops safely.
 
 Every servo period it checks the watchdogs (feedback, robot error / collision / E-stop, the
 chunk's inference, the gripper, the recorder's disk), starts the next action when one is due
 and available (otherwise the streamer decelerates and holds), and sends the streamer's next
 command as ServoJ. Any fault, the time limit or the operator's stop ends in a controlled stop:
 decelerate within the limits while still streaming, then ``Stop()``.
+
+It runs in the controller process (:mod:`app.runtime.controller_process`, ``run()`` on that
+process's main thread); ``start()`` runs it as a thread of the calling process, which only
+``nova-uad bench servo`` uses, as the baseline the process is measured against.
+
+A tick later than 1.5 servo periods after the previous one is an overrun: counted, the missed
+ticks skipped (never sent as a burst), and more than ``controller.max_consecutive_overruns`` in a
+row is a fault.
 """
 
 from __future__ import annotations
@@ -26,6 +34,19 @@ from drivers.dobot.protocol import DobotError, EmergencyStopError, RobotAlarmErr
 
 BRAKE_TIMEOUT_S = 3.0
 JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
+OVERRUN_PERIODS = 1.5
+
+
+def joint_logger(recorder):
+    """An ``after_tick`` for a servo loop run as a thread: every 4th tick's joints to the recorder."""
+    ticks = [0]
+
+    def log(now_ns: int, state, q) -> None:
+        ticks[0] += 1
+        if ticks[0] % JOINT_LOG_EVERY == 0:
+            recorder.joints(now_ns, state.q_rad, q)
+
+    return log
 
 
 class Fault(RuntimeError):
@@ -42,9 +63,14 @@ class ActiveChunk:
 
 
 class ServoLoop:
-    def __init__(self, cfg: Config, arm: NovaArm, motion: MotionController, gripper=None, recorder=None):
+    def __init__(self, cfg: Config, arm: NovaArm, motion: MotionController, gripper=None, recorder=None,
+                 after_tick=None, after_brake_tick=None):  # fmt: skip
+        """``after_tick(now_ns, state, q_command)`` runs after every tick's ServoJ (the controller process
+        publishes and reads its shared memory there); an exception from it stops the loop like a fault.
+        ``after_brake_tick(now_ns, q_command)`` runs after each ServoJ of the controlled stop."""
         self.cfg, self.arm, self.motion = cfg, arm, motion
         self.gripper, self.recorder = gripper, recorder
+        self.after_tick, self.after_brake_tick = after_tick, after_brake_tick
         self.period_s = cfg.robot.servo_period_s
         self.action_period_ns = int(round(1e9 / cfg.policy.action_rate_hz))
         self.executed_per_chunk = cfg.policy.executed_actions
@@ -59,8 +85,10 @@ class ServoLoop:
         self.stop_reason: str | None = None
         self.faulted = False
         self.stopped_at_rest = False
+        self.overruns = 0
+        self.longest_overrun_run = 0
         self._stop_request: tuple[str, bool] | None = None
-        self._thread = threading.Thread(target=self._run, name="servo-loop", daemon=True)
+        self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
         self.finished = threading.Event()
 
     # ---------------------------------------------------------------- other threads' side
@@ -90,6 +118,9 @@ class ServoLoop:
             c = self._current
             left = 0 if c is None else max(0, c.end - c.index)
             return (None if c is None else c.handle.chunk_id), left, len(self.executed)
+
+    def chunk_reference(self, q_measured: np.ndarray) -> np.ndarray:
+        return self.motion.chunk_reference(q_measured)
 
     def current_left_over(self):
         """The current chunk's model-space actions not yet executed (RTC's prev_chunk_left_over)."""
@@ -161,16 +192,31 @@ class ServoLoop:
         r = self.cfg.robot
         self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
 
-    def _run(self) -> None:
+    def _count_overrun(self, now_ns: int, consecutive: int) -> int:
+        """Consecutive overruns after the tick at ``now_ns``; raises when there are too many in a row."""
+        if not self.tick_ns or now_ns - self.tick_ns[-1] <= OVERRUN_PERIODS * self.period_s * 1e9:
+            return 0
+        self.overruns += 1
+        consecutive += 1
+        self.longest_overrun_run = max(self.longest_overrun_run, consecutive)
+        limit = self.cfg.controller.max_consecutive_overruns
+        if consecutive > limit:
+            raise Fault(f"servo loop overran {consecutive} ticks in a row (limit {limit}): "
+                        f"last tick {(now_ns - self.tick_ns[-1]) / 1e6:.1f} ms after the previous one")  # fmt: skip
+        return consecutive
+
+    def run(self) -> None:
+        """The loop itself, on the calling thread, until a stop request or a fault; ends in a controlled stop."""
         try:
             state = self.arm.state()
             self.motion.reset(state.q_rad)
             next_action_ns = 0
             waited = True  # the first action starts whenever it is available
             next_tick = time.monotonic()
-            ticks = 0
+            consecutive_overruns = 0
             while True:
                 now_ns = time.monotonic_ns()
+                consecutive_overruns = self._count_overrun(now_ns, consecutive_overruns)
                 self.tick_ns.append(now_ns)
                 with self._lock:
                     request = self._stop_request
@@ -190,14 +236,13 @@ class ServoLoop:
                         self.motion.hold()
                 q = self.motion.tick()
                 self._send(q)
-                ticks += 1
-                if self.recorder is not None and ticks % JOINT_LOG_EVERY == 0:
-                    self.recorder.joints(now_ns, state.q_rad, q)
+                if self.after_tick is not None:
+                    self.after_tick(now_ns, state, q)
                 next_tick += self.period_s
                 delay = next_tick - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-                else:
+                else:  # late: skip the missed ticks (counted as an overrun on the next one), never burst
                     next_tick = time.monotonic()
         except (RobotAlarmError, EmergencyStopError) as exc:
             self.stop_reason, self.faulted = f"{self._controller_state_reason()}ServoJ refused: {exc}", True
@@ -239,10 +284,13 @@ class ServoLoop:
         next_tick = time.monotonic()
         while sending and time.monotonic() < deadline and not self.motion.streamer.at_rest:
             try:
-                self._send(self.motion.tick())
+                q = self.motion.tick()
+                self._send(q)
             except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
                 sending = False
                 break
+            if self.after_brake_tick is not None:
+                self.after_brake_tick(time.monotonic_ns(), q)
             next_tick += self.period_s
             delay = next_tick - time.monotonic()
             if delay > 0:

@@ -177,6 +177,9 @@ def summarize(result, out=print) -> None:
     )
     out(f"  servo period p50 {result.servo_period_ms['p50']:.2f} ms  p99 {result.servo_period_ms['p99']:.2f} ms  "
         f"max {result.servo_period_ms['max']:.2f} ms")  # fmt: skip
+    c = result.controller
+    where = f"controller process ({c['realtime']}), CPU {c['cpu_percent']:.1f}%" if c["process"] else c["realtime"]
+    out(f"  servo loop: {where}, {c['overruns']} overruns")
     out(f"  stop: {result.stop_reason} ({'at rest' if result.stopped_at_rest else 'NOT at rest'})")
     if result.recording:
         out(f"  recording: {result.recording}  (open with: rerun {result.recording})")

@@ -1,0 +1,749 @@
+"""The arm's side in its own process: the controller process and its handle in the main process.
+
+The controller process (``multiprocessing`` spawn context) owns the arm's dashboard and feedback
+connections from connect to close and runs everything that commands the arm: the servo loop of
+an episode (streamer, IK, safety checker, watchdogs, ServoJ; :class:`app.runtime.servo_loop.ServoLoop`
+on its main thread) and the slow set-up moves (home pose, calibration). It asks for real-time
+scheduling (SCHED_FIFO at ``controller.realtime_priority``, ``controller.cpu`` if set) and runs
+without it when refused; the episode summary says which it got. It sleeps between ticks.
+
+The main process (conductor, inference, cameras, gripper, recorder) talks to it through one
+shared-memory block (:mod:`app.runtime.exchange`: chunks in; state, executed actions, ticks and
+the end of a session out; a stop request in) and, for the rare commands (connect, a move, drag
+mode, a tool output), a pipe. Nothing is pickled per tick.
+
+Failure of either side:
+- main process dies (SIGKILL included): the controller sees its parent change within a servo
+  period, brakes within the limits while streaming, sends ``Stop()`` and exits;
+- controller dies or hangs (no heartbeat for ``controller.stall_periods`` servo periods while the
+  arm moves): the main process's watcher thread notices within that time, SIGKILLs it if it still
+  lives (the dashboard takes one client at a time), connects, sends ``Stop()`` and ends the
+  episode as faulted with the reason.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import multiprocessing.connection
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.config import Config
+from app.control.kinematics import IKError, Nova2Kinematics
+from app.control.motion import SETUP_SPEED_FRACTION, MotionController, MoveInterrupted, move_to_joints
+from app.control.safety import SafetyViolation
+from app.errors import MotionStopped
+from app.runtime import exchange as x
+from app.runtime.servo_loop import Fault, ServoLoop
+from app.runtime.timeline import ExecutedAction
+from drivers.dobot.arm import ArmState, NovaArm, StaleFeedbackError
+from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
+from drivers.dobot.protocol import DobotError
+
+READY_TIMEOUT_S = 60.0  # spawning re-imports the app (pinocchio, ruckig) in the child
+JOINT_LOG_EVERY = 4  # the recorder gets every 4th tick's joints (~31 Hz at 8 ms)
+STOP_DELIVERY_S = 1.0  # after the controller died: keep trying to reach the dashboard this long
+
+# Exceptions that cross the pipe by name (anything else arrives as RuntimeError with its text).
+_EXCEPTIONS = {cls.__name__: cls for cls in (ConnectionError, ConnectionLostError, StaleFeedbackError, MoveInterrupted,
+                                             SafetyViolation, MotionStopped, IKError, DobotError, ValueError,
+                                             ReplyTimeoutError)}  # fmt: skip
+
+
+class ControllerDied(ConnectionError):
+    """The controller process is gone (died, hung and killed, or closed)."""
+
+
+# ==================================================================================== child side
+
+
+def connect_and_enable(arm: NovaArm, cfg: Config) -> None:
+    """Connect, check the controller is ready, enable with the payload and wait until enabled."""
+    arm.connect()
+    state = arm.state()
+    if state.error or state.estop:
+        raise ConnectionError(f"robot not ready: mode {state.mode_name}{', E-stop active' if state.estop else ''}")
+    arm.enable(cfg.robot.payload.mass_kg, cfg.robot.payload.center_of_mass_m)
+    deadline = time.monotonic() + 2.0
+    while not arm.state().enabled:  # the feedback shows the new mode a packet or two later
+        if time.monotonic() > deadline:
+            raise ConnectionError(f"robot did not enable: mode {arm.state().mode_name}")
+        time.sleep(0.01)
+
+
+def _ask_for_realtime(cfg: Config) -> tuple[bool, str]:
+    c = cfg.controller
+    granted, parts = True, []
+    if c.realtime_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(c.realtime_priority))
+            parts.append(f"SCHED_FIFO priority {c.realtime_priority}")
+        except OSError as exc:
+            granted = False
+            parts.append(f"SCHED_FIFO priority {c.realtime_priority} refused ({exc.strerror}): normal scheduling")
+    else:
+        granted = False
+        parts.append("normal scheduling (controller.realtime_priority 0)")
+    if c.cpu is not None:
+        try:
+            os.sched_setaffinity(0, {c.cpu})
+            parts.append(f"pinned to CPU {c.cpu}")
+        except OSError as exc:
+            parts.append(f"CPU {c.cpu} refused ({exc.strerror})")
+    return granted, "; ".join(parts)
+
+
+class _SharedChunkTimes:
+    def __init__(self):
+        self.urgent_release_ns = 0
+        self.tail_release_ns = 0
+
+
+class SharedChunk:
+    """A chunk slot seen from the controller: the ChunkHandle interface the servo loop reads."""
+
+    model_actions = None  # RTC's left-over is taken in the main process, which holds the real handle
+
+    def __init__(self, slot, chunk_id: int, num_urgent: int):
+        self._slot, self.chunk_id, self.num_urgent = slot, chunk_id, num_urgent
+        self.times = _SharedChunkTimes()
+        self._seen_seq = -1
+        self._cached: tuple[np.ndarray | None, str | None] = (None, None)
+
+    def snapshot(self) -> tuple[np.ndarray | None, str | None]:
+        if int(self._slot["seq"]) == self._seen_seq:
+            return self._cached
+        record = x.read_locked(self._slot)
+        if record is None:
+            return self._cached
+        if int(record["chunk_id"]) != self.chunk_id:
+            return None, f"chunk {self.chunk_id}: its shared-memory slot was reused while it executed"
+        self.times.urgent_release_ns = int(record["urgent_release_ns"])
+        self.times.tail_release_ns = int(record["tail_release_ns"])
+        released = int(record["released"])
+        error = x.text(record["error"]) or None
+        self._cached = (np.array(record["actions"][:released]) if released else None), error
+        self._seen_seq = int(record["seq"])
+        return self._cached
+
+
+class _SharedGripper:
+    """The gripper as the servo loop sees it in the controller: targets go to the main process's gripper."""
+
+    error = None  # gripper faults are watched in the main process, which requests the stop
+
+    def __init__(self, ex: x.Exchange):
+        self._ex = ex
+
+    def set_target(self, fraction_open: float) -> None:
+        self._ex["gripper_target"] = fraction_open
+        self._ex["gripper_seq"] += 1
+
+
+class _ExecutedRing:
+    """The servo loop's recorder in the controller: each started action goes to the executed ring."""
+
+    error = None  # the recorder (and its disk) live in the main process, which requests the stop
+
+    def __init__(self, ex: x.Exchange, loop_executed: list):
+        self._ex, self._executed = ex, loop_executed
+
+    def executed(self, now_ns: int, action, kind: str) -> None:
+        record = self._executed[-1]
+        count = int(self._ex["executed_count"])
+        entry = self._ex["executed"][count % x.EXECUTED_RING]
+        entry["chunk_id"], entry["index"], entry["available_ns"] = record.chunk_id, record.index, record.available_ns
+        entry["kind"] = x.KIND_URGENT if kind == "urgent" else x.KIND_TAIL
+        entry["start_ns"], entry["action"] = now_ns, action
+        self._ex["executed_count"] = count + 1
+
+
+class Controller:
+    """The controller process's one object: the arm, the exchange, the pipe; ``serve()`` until closed."""
+
+    def __init__(self, cfg: Config, ex: x.Exchange, conn, parent_pid: int):
+        self.cfg, self.ex, self.conn, self.parent_pid = cfg, ex, conn, parent_pid
+        self.period_s = cfg.robot.servo_period_s
+        self.arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
+        self.kinematics = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+        self.connected = False
+        self.closing = False
+        self._pending_session: tuple[int, int] | None = None
+        self._stop_base = 0
+        self.signalled: str | None = None  # SIGTERM or SIGHUP sent to this process alone
+
+    def on_signal(self, signum, _frame) -> None:
+        self.signalled = signal.Signals(signum).name
+
+    # ------------------------------------------------------------------ liveness and state
+    def parent_alive(self) -> bool:
+        return os.getppid() == self.parent_pid
+
+    def heartbeat(self) -> None:
+        self.ex["heartbeat_ns"] = time.monotonic_ns()
+
+    def publish_state(self, state: ArmState | None = None) -> None:
+        problem = ""
+        if state is None and self.connected:
+            try:
+                state = self.arm.state()
+            except ConnectionError as exc:
+                problem = f"lost: {exc}"
+            except StaleFeedbackError as exc:
+                problem = f"stale: {exc}"
+        elif not self.connected:
+            problem = "lost: the arm is not connected"
+        fields = {"problem": x.encode(problem)}
+        if state is not None:
+            fields.update(q=state.q_rad, qd=state.qd_rad_s, q_target=state.q_target_rad,
+                          tool_position=state.tool_position_m, tool_rpy=state.tool_rpy_rad, mode=state.mode,
+                          error=state.error, collision=state.collision, estop=state.estop, enabled=state.enabled,
+                          command_id=state.current_command_id, timestamp_ms=state.timestamp_ms,
+                          received_ns=state.received_ns)  # fmt: skip
+        x.write_locked(self.ex["state"], fields)
+
+    def stop_requested(self) -> tuple[str, bool] | None:
+        if int(self.ex["stop_seq"]) == self._stop_base:
+            return None
+        return x.text(self.ex["stop_reason"]) or "stop requested", bool(self.ex["stop_fault"])
+
+    # ------------------------------------------------------------------ the process's loop
+    def serve(self) -> None:
+        while not self.closing:
+            if not self.parent_alive():
+                self._stop_and_exit()
+                return
+            self.heartbeat()
+            self.publish_state()
+            if self._pending_session is not None:
+                session, self._stop_base = self._pending_session
+                self._pending_session = None
+                self.run_session(session)
+                continue
+            if self.signalled:
+                self._stop_and_exit()
+                return
+            if self.conn.poll(self.period_s) and not self._answer_one():
+                self._stop_and_exit()  # the main process's end closed: it is going away
+                return
+        self.arm.close()
+
+    def _answer_one(self) -> bool:
+        """Answer one command; False when the main process's end of the pipe is gone."""
+        try:
+            name, args = self.conn.recv()
+        except (EOFError, OSError):
+            return False
+        try:
+            value = getattr(self, f"rpc_{name}")(*args)
+            self.conn.send(("ok", value))
+        except Exception as exc:  # reported to the caller, who re-raises it
+            self.conn.send(("error", type(exc).__name__, str(exc)))
+        return True
+
+    def _stop_and_exit(self) -> None:
+        """The main process is gone (or this process was told to end), any servo loop has braked: Stop(), exit."""
+        if self.connected:
+            try:
+                self.arm.stop()
+            except (ConnectionError, ReplyTimeoutError, DobotError, OSError):
+                pass
+            self.arm.close()
+        self.closing = True
+
+    # ------------------------------------------------------------------ commands from the main process
+    def rpc_connect(self) -> None:
+        self.connected = True  # from here on, Stop() is attempted on the way out whatever happens
+        connect_and_enable(self.arm, self.cfg)
+        self.publish_state()
+
+    def rpc_close(self) -> None:
+        self.closing = True
+
+    def rpc_start_drag(self) -> None:
+        self.arm.start_drag()
+
+    def rpc_stop_drag(self) -> None:
+        self.arm.stop_drag()
+
+    def rpc_stop(self) -> None:
+        self.arm.stop()
+
+    def rpc_tool_do(self, index: int, on: bool) -> None:
+        self.arm.tool_do(index, on)
+
+    def rpc_move_to_joints(self, goal, speed_fraction: float, timeout_s: float, stop_base: int) -> list:
+        """A slow set-up move with the watchdogs and the stop request checked every period."""
+        self._stop_base = stop_base
+        r = self.cfg.robot
+
+        def send(q):
+            self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
+
+        def should_stop() -> str | None:
+            self.heartbeat()
+            if not self.parent_alive():
+                return "the main process died"
+            try:
+                state = self.arm.state()
+            except (ConnectionError, StaleFeedbackError) as exc:
+                return str(exc)
+            self.publish_state(state)
+            if state.estop or state.collision or state.error:
+                return f"controller reports {state.mode_name}{' with E-stop' if state.estop else ''}"
+            request = self.stop_requested()
+            return request[0] if request else None
+
+        self.ex["moving"] = 1
+        try:
+            q = move_to_joints(self.cfg, self.arm.state().q_rad, np.asarray(goal, dtype=float), send, self.kinematics,
+                               speed_fraction, timeout_s, should_stop=should_stop)  # fmt: skip
+        except MoveInterrupted:
+            self._stop_quietly()
+            raise
+        finally:
+            self.ex["moving"] = 0
+        return np.asarray(q).tolist()
+
+    def _stop_quietly(self) -> None:
+        try:
+            self.arm.stop()
+        except (ConnectionError, ReplyTimeoutError, DobotError, OSError):
+            pass
+
+    def rpc_start_session(self, session: int, stop_base: int) -> None:
+        """Start a servo session (an episode) as soon as this reply is sent."""
+        self._pending_session = (session, stop_base)
+
+    # ------------------------------------------------------------------ a servo session
+    def run_session(self, session: int) -> None:
+        ex = self.ex
+        ex["session"], ex["finished"], ex["servo_active"] = session, 0, 1
+        ex["executed_count"] = ex["tick_count"] = 0
+        ex["need_chunk"], ex["current_chunk_id"], ex["current_left"] = 0, -1, 0
+        offer_seen = int(ex["offer_seq"])
+        motion = MotionController(self.cfg, self.kinematics)
+        loop = ServoLoop(self.cfg, self.arm, motion, _SharedGripper(ex))
+        loop.recorder = _ExecutedRing(ex, loop.executed)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+
+        def after_tick(now_ns: int, state: ArmState, q: np.ndarray) -> None:
+            nonlocal offer_seen
+            ex["heartbeat_ns"] = now_ns
+            self.publish_state(state)
+            count = int(ex["tick_count"])
+            tick = ex["ticks"][count % x.TICK_RING]
+            tick["tick_ns"], tick["q_measured"], tick["q_command"] = now_ns, state.q_rad, q
+            ex["tick_count"] = count + 1
+            ex["last_command"], ex["has_last_command"] = q, 1
+            current, left, _ = loop.progress()
+            ex["current_chunk_id"], ex["current_left"] = (-1 if current is None else current), left
+            ex["need_since_ns"] = loop.need_since_ns
+            ex["need_chunk"] = loop.need_chunk.is_set()
+            if int(ex["offer_seq"]) != offer_seen:
+                offer_seen = int(ex["offer_seq"])
+                slot = ex["chunks"][int(ex["offer_slot"])]
+                record = x.read_locked(slot)
+                if record is not None:
+                    chunk = SharedChunk(slot, int(record["chunk_id"]), int(record["num_urgent"]))
+                    loop.offer_chunk(chunk, record["q_reference"].copy(), int(record["request_ns"]),
+                                     int(record["skip"]))  # fmt: skip
+            request = self.stop_requested()
+            if request is not None:
+                loop.request_stop(*request)
+            if self.signalled:
+                loop.request_stop(f"{self.signalled} to the controller process", True)
+            if not self.parent_alive():
+                raise Fault("the main process died")
+            if self.conn.poll(0) and not self._answer_one():
+                raise Fault("the main process closed its link to the controller")
+
+        def after_brake_tick(now_ns: int, q: np.ndarray) -> None:
+            ex["heartbeat_ns"] = now_ns
+            self.publish_state()
+            count = int(ex["tick_count"])
+            tick = ex["ticks"][count % x.TICK_RING]
+            tick["tick_ns"], tick["q_command"] = now_ns, q
+            tick["q_measured"] = ex["state"]["q"]
+            ex["tick_count"] = count + 1
+            ex["last_command"] = q
+
+        loop.after_tick, loop.after_brake_tick = after_tick, after_brake_tick
+        loop.run()
+        ex["overruns"], ex["longest_overrun_run"] = loop.overruns, loop.longest_overrun_run
+        ex["cpu_s"], ex["wall_s"] = time.process_time() - cpu0, time.monotonic() - wall0
+        ex["faulted"], ex["at_rest"] = loop.faulted, loop.stopped_at_rest
+        ex["servo_reason"] = x.encode(loop.stop_reason or "unknown")
+        ex["servo_active"] = 0
+        ex["finished"] = 1
+        if not self.parent_alive():
+            self._stop_and_exit()
+
+
+def controller_main(cfg: Config, exchange_name: str, conn, parent_pid: int) -> None:
+    """The controller process's entry point."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle: it asks for the stop
+    ex = x.Exchange.attach(exchange_name, cfg.policy.chunk_size, cfg.policy.features.action_dim)
+    granted, realtime = _ask_for_realtime(cfg)
+    ex["realtime"] = x.encode(realtime)
+    controller = Controller(cfg, ex, conn, parent_pid)
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # brake and stop, never die mid-stream
+        signal.signal(sig, controller.on_signal)
+    conn.send(("ready", os.getpid(), granted, realtime))
+    try:
+        controller.serve()
+    finally:
+        ex.view = None
+        ex.memory.close()
+
+
+# ==================================================================================== main-process side
+
+
+@dataclass
+class _Flag:
+    """``need_chunk`` as the episode runner reads it."""
+
+    ex: x.Exchange
+
+    def is_set(self) -> bool:
+        return bool(self.ex["need_chunk"])
+
+
+class ControllerProcess:
+    """The main process's handle on the controller process: the arm as the app sees it (``state()``,
+    set-up moves, drag mode, tool outputs) and ``start_servo`` for an episode."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.period_s = cfg.robot.servo_period_s
+        self.ex: x.Exchange | None = None
+        self.pid: int | None = None
+        self.realtime = ""
+        self.realtime_granted = False
+        self.dead_reason: str | None = None
+        self._proc = None
+        self._conn = None
+        self._rpc_lock = threading.Lock()
+        self._closing = False
+        self._session_count = 0
+        self._session: ServoSession | None = None
+        self._watcher: threading.Thread | None = None
+        self._stop_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> ControllerProcess:
+        self.ex = x.Exchange.create(self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
+        ctx = mp.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=controller_main, args=(self.cfg, self.ex.name, child_conn, os.getpid()),
+                                 name="nova-uad-controller", daemon=True)  # fmt: skip
+        self._proc.start()
+        child_conn.close()
+        if not self._conn.poll(READY_TIMEOUT_S):
+            self._kill()
+            raise ControllerDied(f"the controller process did not start within {READY_TIMEOUT_S} s")
+        _, self.pid, self.realtime_granted, self.realtime = self._conn.recv()
+        self._watcher = threading.Thread(target=self._watch, name="controller-watcher", daemon=True)
+        self._watcher.start()
+        return self
+
+    def connect(self) -> ControllerProcess:
+        """Connect and enable the arm (in the controller process)."""
+        self.call("connect", timeout_s=self.cfg.robot.connect_timeout_s + 5.0)
+        return self
+
+    def close(self) -> None:
+        """Disconnect the arm and end the controller process (nothing moves at this point)."""
+        if self._proc is None:
+            return
+        if self._session is not None and not self._session.finished.is_set():
+            self._session.request_stop("closing", fault=True)
+            self._session.finished.wait(5.0)
+        self._closing = True
+        if self.dead_reason is None:
+            try:
+                self.call("close", timeout_s=2.0)
+            except (ControllerDied, TimeoutError, OSError, EOFError):
+                pass
+        self._proc.join(5.0)
+        self._kill()
+        if self._watcher is not None:
+            self._watcher.join(2.0)
+        self._conn.close()
+        self.ex.close()
+        self._proc = None
+
+    def _kill(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2.0)
+
+    # ------------------------------------------------------------------ commands
+    def call(self, name: str, *args, timeout_s: float | None = None):
+        """Run ``rpc_<name>`` in the controller process; its exception is raised here."""
+        with self._rpc_lock:
+            if self.dead_reason is not None:
+                raise ControllerDied(self.dead_reason)
+            self._conn.send((name, args))
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not self._conn.poll(0.05):
+                if self.dead_reason is not None or not self._proc.is_alive():
+                    raise ControllerDied(self.dead_reason or "the controller process exited")
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"controller process: no answer to {name} within {timeout_s} s")
+            reply = self._conn.recv()
+        if reply[0] == "ok":
+            return reply[1]
+        _, kind, message = reply
+        raise _EXCEPTIONS.get(kind, RuntimeError)(message)
+
+    def state(self) -> ArmState:
+        """The measured arm state the controller last published."""
+        if self.dead_reason is not None:
+            raise ControllerDied(self.dead_reason)
+        record = x.read_locked(self.ex["state"])
+        if record is None:
+            raise StaleFeedbackError("the controller process's state is being written")
+        problem = x.text(record["problem"])
+        if problem.startswith("lost: "):
+            raise ConnectionError(problem[len("lost: ") :])
+        if problem:
+            raise StaleFeedbackError(problem[len("stale: ") :])
+        age_s = (time.monotonic_ns() - int(record["received_ns"])) / 1e9
+        if age_s > self.cfg.safety.feedback_stale_s + 2 * self.cfg.controller.stall_periods * self.period_s:
+            raise StaleFeedbackError(f"the controller process published no state for {age_s:.3f} s")
+        return ArmState(
+            q_rad=record["q"].copy(), qd_rad_s=record["qd"].copy(), q_target_rad=record["q_target"].copy(),
+            tool_position_m=record["tool_position"].copy(), tool_rpy_rad=record["tool_rpy"].copy(),
+            mode=int(record["mode"]), error=bool(record["error"]), collision=bool(record["collision"]),
+            estop=bool(record["estop"]), enabled=bool(record["enabled"]), current_command_id=int(record["command_id"]),
+            timestamp_ms=int(record["timestamp_ms"]), received_ns=int(record["received_ns"]),
+        )  # fmt: skip
+
+    def move_to_joints(self, goal, speed_fraction: float = SETUP_SPEED_FRACTION, timeout_s: float = 60.0):
+        """The slow set-up move (home, calibration) in the controller; ``request_stop`` brakes it."""
+        q = self.call("move_to_joints", np.asarray(goal, dtype=float).tolist(), speed_fraction, timeout_s,
+                      int(self.ex["stop_seq"]), timeout_s=timeout_s + 10.0)  # fmt: skip
+        return np.asarray(q)
+
+    def request_stop(self, reason: str, fault: bool = False) -> None:
+        """Brake whatever moves now (a set-up move or an episode) and send Stop()."""
+        with self._stop_lock:
+            self.ex["stop_reason"], self.ex["stop_fault"] = x.encode(reason), fault
+            self.ex["stop_seq"] += 1
+
+    def start_drag(self) -> None:
+        self.call("start_drag")
+
+    def stop_drag(self) -> None:
+        self.call("stop_drag")
+
+    def stop(self) -> None:
+        self.call("stop")
+
+    def tool_do(self, index: int, on: bool) -> None:
+        self.call("tool_do", index, on)
+
+    def start_servo(self, recorder=None, gripper=None) -> ServoSession:
+        """Run the servo loop in the controller for one episode; the session is the episode's view of it."""
+        self._session_count += 1
+        session = ServoSession(self, self._session_count, recorder, gripper)
+        self._session = session
+        self.call("start_session", session.number, int(self.ex["stop_seq"]))
+        return session
+
+    # ------------------------------------------------------------------ the watcher thread
+    def _watch(self) -> None:
+        """Death or a hung heartbeat of the controller; drains the running session's rings."""
+        stall_ns = self.cfg.controller.stall_periods * self.period_s * 1e9
+        sentinel = self._proc.sentinel
+        while not self._closing:
+            died = multiprocessing.connection.wait([sentinel], timeout=self.period_s / 2)
+            if self._closing:
+                break
+            session = self._session
+            if died:
+                self._controller_lost(f"the controller process died (exit code {self._proc.exitcode})")
+                break
+            moving = bool(self.ex["servo_active"]) or bool(self.ex["moving"])
+            silent_ns = time.monotonic_ns() - int(self.ex["heartbeat_ns"])
+            if moving and silent_ns > stall_ns:
+                self._controller_lost(f"the controller process hung (no heartbeat for {silent_ns / 1e6:.1f} ms, "
+                                      f"limit {stall_ns / 1e6:.1f} ms); killed")  # fmt: skip
+                break
+            if session is not None and not session.finished.is_set():
+                session.drain()
+
+    def _controller_lost(self, reason: str) -> None:
+        self.dead_reason = reason
+        self._kill()
+        delivered = self._deliver_stop()
+        session = self._session
+        if session is not None and not session.finished.is_set():
+            session.drain()
+            session.end_lost(reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}")
+
+    def _deliver_stop(self) -> str | None:
+        """Connect to the dashboard and send Stop(); the reason it could not, or None."""
+        r = self.cfg.robot
+        deadline = time.monotonic() + STOP_DELIVERY_S
+        why = "no attempt"
+        while time.monotonic() < deadline:
+            client = DashboardClient(r.address, r.dashboard_port, min(r.connect_timeout_s, 0.5), r.reply_timeout_s)
+            try:
+                client.connect()
+                client.request("Stop()")
+                return None
+            except (ConnectionError, ReplyTimeoutError, DobotError, OSError) as exc:
+                why = str(exc)  # the port may still be held by the dead process's socket for a moment
+                time.sleep(0.02)
+            finally:
+                client.close()
+        return why
+
+
+class ServoSession:
+    """One episode's servo loop in the controller, seen from the main process (the ServoLoop interface
+    the episode runner uses: offer chunks, progress, need, executed actions, ticks, stop, the end)."""
+
+    def __init__(self, controller: ControllerProcess, number: int, recorder=None, gripper=None):
+        self.controller, self.number = controller, number
+        self.ex = controller.ex
+        self.recorder, self.gripper = recorder, gripper
+        cfg = controller.cfg
+        self.action_period_ns = int(round(1e9 / cfg.policy.action_rate_hz))
+        self.executed: list[ExecutedAction] = []
+        self.tick_ns: list[int] = []
+        self.need_chunk = _Flag(self.ex)
+        self.finished = threading.Event()
+        self.stop_reason: str | None = None
+        self.faulted = False
+        self.stopped_at_rest = False
+        self.overruns = 0
+        self.longest_overrun_run = 0
+        self.cpu_percent = 0.0
+        self.realtime = controller.realtime
+        self._handles: dict[int, object] = {}
+        self._skips: dict[int, int] = {}
+        self._offers = 0
+        self._publish_lock = threading.Lock()
+        self._drain_lock = threading.Lock()
+        self._executed_read = self._ticks_read = 0
+        self._gripper_seen = int(self.ex["gripper_seq"])
+        self._stop_sent = False
+
+    @property
+    def need_since_ns(self) -> int:
+        return int(self.ex["need_since_ns"])
+
+    def request_stop(self, reason: str, fault: bool = False) -> None:
+        if not self._stop_sent:  # the first reason is the one the episode ends with
+            self._stop_sent = True
+            self.controller.request_stop(reason, fault)
+
+    def join(self, timeout: float | None = None) -> None:
+        self.finished.wait(timeout)
+
+    # ------------------------------------------------------------------ chunks in
+    def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
+        slot_index = self._offers % x.CHUNK_SLOTS
+        self._offers += 1
+        slot = self.ex["chunks"][slot_index]
+        self._handles[handle.chunk_id], self._skips[handle.chunk_id] = handle, skip
+        for old in [k for k in self._handles if k < handle.chunk_id - x.CHUNK_SLOTS]:
+            del self._handles[old], self._skips[old]
+        with self._publish_lock:
+            x.write_locked(slot, {
+                "chunk_id": handle.chunk_id, "num_urgent": handle.num_urgent, "skip": skip, "request_ns": request_ns,
+                "q_reference": np.asarray(q_reference, dtype=float), "released": 0, "error": b"",
+                "urgent_release_ns": 0, "tail_release_ns": 0,
+            })  # fmt: skip
+        handle.add_listener(lambda h: self._publish(slot, h))
+        self.ex["offer_slot"] = slot_index
+        self.ex["offer_seq"] += 1
+
+    def _publish(self, slot, handle) -> None:
+        """The actions the handle has released so far into its slot (called on each release)."""
+        actions, error = handle.snapshot()
+        fields = {"urgent_release_ns": handle.times.urgent_release_ns, "tail_release_ns": handle.times.tail_release_ns,
+                  "error": x.encode(error or "")}  # fmt: skip
+        with self._publish_lock:
+            if int(slot["chunk_id"]) != handle.chunk_id:
+                return  # the slot holds a newer chunk already
+            if actions is not None:
+                n = len(actions)
+                slot["seq"] += 1
+                slot["actions"][:n] = np.asarray(actions, dtype=float)
+                slot["released"] = n
+                for key, value in fields.items():
+                    slot[key] = value
+                slot["seq"] += 1
+            else:
+                x.write_locked(slot, fields)
+
+    # ------------------------------------------------------------------ what the episode runner reads
+    def progress(self) -> tuple[int | None, int, int]:
+        current = int(self.ex["current_chunk_id"])
+        return (None if current < 0 else current), int(self.ex["current_left"]), int(self.ex["executed_count"])
+
+    def current_left_over(self):
+        """The current chunk's model-space actions not yet executed (RTC's prev_chunk_left_over)."""
+        current, left, _ = self.progress()
+        handle = self._handles.get(current)
+        if handle is None or handle.model_actions is None:
+            return None
+        index = self._skips.get(current, 0) + self.controller.cfg.policy.executed_actions - left
+        return handle.model_actions[index:]
+
+    def chunk_reference(self, q_measured: np.ndarray) -> np.ndarray:
+        if self.controller.cfg.policy.chunk_reference == "commanded" and self.ex["has_last_command"]:
+            return np.array(self.ex["last_command"])
+        return np.asarray(q_measured, dtype=float)
+
+    # ------------------------------------------------------------------ the watcher's side
+    def drain(self) -> None:
+        """New executed actions and ticks to the episode's lists and the recorder; the gripper target; the end."""
+        with self._drain_lock:
+            ex = self.ex
+            finished = bool(ex["finished"]) and int(ex["session"]) == self.number
+            count = int(ex["executed_count"])
+            for i in range(self._executed_read, count):
+                e = ex["executed"][i % x.EXECUTED_RING]
+                kind = "urgent" if int(e["kind"]) == x.KIND_URGENT else "tail"
+                self.executed.append(ExecutedAction(int(e["chunk_id"]), int(e["index"]), int(e["available_ns"]), kind))
+                if self.recorder is not None:
+                    self.recorder.executed(int(e["start_ns"]), np.array(e["action"]), kind)
+            self._executed_read = max(self._executed_read, count)
+            ticks = int(ex["tick_count"])
+            for i in range(max(self._ticks_read, ticks - x.TICK_RING), ticks):
+                t = ex["ticks"][i % x.TICK_RING]
+                self.tick_ns.append(int(t["tick_ns"]))
+                if self.recorder is not None and i % JOINT_LOG_EVERY == 0:
+                    self.recorder.joints(int(t["tick_ns"]), np.array(t["q_measured"]), np.array(t["q_command"]))
+            self._ticks_read = max(self._ticks_read, ticks)
+            if self.gripper is not None:
+                if int(ex["gripper_seq"]) != self._gripper_seen:
+                    self._gripper_seen = int(ex["gripper_seq"])
+                    self.gripper.set_target(float(ex["gripper_target"]))
+                if self.gripper.error:
+                    self.request_stop(self.gripper.error, fault=True)
+            if self.recorder is not None and self.recorder.error:
+                self.request_stop(f"disk: {self.recorder.error}", fault=True)
+            if finished and not self.finished.is_set():
+                self.stop_reason = x.text(ex["servo_reason"])
+                self.faulted, self.stopped_at_rest = bool(ex["faulted"]), bool(ex["at_rest"])
+                self.overruns, self.longest_overrun_run = int(ex["overruns"]), int(ex["longest_overrun_run"])
+                wall = float(ex["wall_s"])
+                self.cpu_percent = 100.0 * float(ex["cpu_s"]) / wall if wall > 0 else 0.0
+                self.finished.set()
+
+    def end_lost(self, reason: str) -> None:
+        """The controller died or hung: the watcher killed it and delivered Stop() (or says why not)."""
+        self.stop_reason, self.faulted, self.stopped_at_rest = reason, True, False
+        self.finished.set()

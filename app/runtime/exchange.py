@@ -1,0 +1,133 @@
+"""The shared memory between the main process and the controller process: one typed block.
+
+Nothing is pickled per tick. The block is one numpy structured record (:func:`exchange_dtype`):
+
+- written by the main process: the chunk slots (actions released so far, release and request
+  times, the chunk-start reference), the offer of the next chunk, the stop request;
+- written by the controller: the measured arm state, its heartbeat, the executed-action ring
+  (one record per action started), the tick ring (every servo tick: its time, the measured and the
+  commanded joints), the servo session's progress, the gripper target, and how the session ended.
+
+Each field has one writer. Multi-field values that a reader must see whole (a chunk slot, the
+arm state) sit behind a sequence lock: the writer makes the counter odd, writes, makes it even;
+a reader copies and retries if the counter was odd or changed. Rings are append-only with a
+write count; the reader keeps its own read count. Strings are fixed-size UTF-8 bytes.
+"""
+
+from __future__ import annotations
+
+from multiprocessing import shared_memory
+
+import numpy as np
+
+CHUNK_SLOTS = 4  # at most two chunks are live (executing, next); a slot is reused four offers later
+EXECUTED_RING = 4096  # actions; the main process drains it every few milliseconds
+TICK_RING = 8192  # servo ticks (65 s at 8 ms)
+TEXT = "S400"
+
+KIND_URGENT, KIND_TAIL = 1, 2
+
+
+def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
+    chunk = np.dtype([
+        ("seq", "<u8"), ("chunk_id", "<i8"), ("released", "<i4"), ("num_urgent", "<i4"), ("skip", "<i4"),
+        ("request_ns", "<i8"), ("urgent_release_ns", "<i8"), ("tail_release_ns", "<i8"),
+        ("q_reference", "<f8", (6,)), ("actions", "<f8", (horizon, action_dim)), ("error", TEXT),
+    ])  # fmt: skip
+    state = np.dtype([
+        ("seq", "<u8"), ("q", "<f8", (6,)), ("qd", "<f8", (6,)), ("q_target", "<f8", (6,)),
+        ("tool_position", "<f8", (3,)), ("tool_rpy", "<f8", (3,)), ("mode", "<i4"), ("error", "u1"),
+        ("collision", "u1"), ("estop", "u1"),
+        ("enabled", "u1"), ("command_id", "<i8"), ("timestamp_ms", "<i8"), ("received_ns", "<i8"),
+        ("problem", TEXT),  # why there is no fresh state: "lost: ..." or "stale: ...", else empty
+    ])  # fmt: skip
+    executed = np.dtype([("chunk_id", "<i8"), ("index", "<i4"), ("kind", "u1"), ("available_ns", "<i8"),
+                         ("start_ns", "<i8"), ("action", "<f8", (action_dim,))])  # fmt: skip
+    tick = np.dtype([("tick_ns", "<i8"), ("q_measured", "<f8", (6,)), ("q_command", "<f8", (6,))])
+    return np.dtype([
+        ("heartbeat_ns", "<i8"),
+        ("state", state),
+        ("stop_seq", "<u8"), ("stop_fault", "u1"), ("stop_reason", TEXT),
+        ("offer_seq", "<u8"), ("offer_slot", "<i4"),
+        ("chunks", chunk, (CHUNK_SLOTS,)),
+        ("session", "<u8"),  # which servo session the fields below describe
+        ("servo_active", "u1"), ("moving", "u1"), ("finished", "u1"), ("faulted", "u1"), ("at_rest", "u1"),
+        ("servo_reason", TEXT),
+        ("need_chunk", "u1"), ("need_since_ns", "<i8"),
+        ("current_chunk_id", "<i8"), ("current_left", "<i4"),
+        ("executed_count", "<u8"), ("executed", executed, (EXECUTED_RING,)),
+        ("tick_count", "<u8"), ("ticks", tick, (TICK_RING,)),
+        ("last_command", "<f8", (6,)), ("has_last_command", "u1"),
+        ("gripper_seq", "<u8"), ("gripper_target", "<f8"),
+        ("overruns", "<i8"), ("longest_overrun_run", "<i4"),
+        ("realtime", TEXT), ("cpu_s", "<f8"), ("wall_s", "<f8"),
+    ])  # fmt: skip
+
+
+class Exchange:
+    """The block and a typed view of it; ``create`` in the main process, ``attach`` in the controller."""
+
+    def __init__(self, memory: shared_memory.SharedMemory, dtype: np.dtype, owner: bool):
+        self.memory, self.dtype, self.owner = memory, dtype, owner
+        self.view = np.ndarray((), dtype=dtype, buffer=memory.buf)
+
+    @classmethod
+    def create(cls, horizon: int, action_dim: int) -> Exchange:
+        dtype = exchange_dtype(horizon, action_dim)
+        memory = shared_memory.SharedMemory(create=True, size=dtype.itemsize)
+        memory.buf[:] = bytes(dtype.itemsize)
+        return cls(memory, dtype, owner=True)
+
+    @classmethod
+    def attach(cls, name: str, horizon: int, action_dim: int) -> Exchange:
+        # The main process owns (and unlinks) the block; a spawned child shares its resource tracker,
+        # which then cleans the block up if the main process dies without unlinking it.
+        memory = shared_memory.SharedMemory(name=name)
+        return cls(memory, exchange_dtype(horizon, action_dim), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self.memory.name
+
+    def close(self) -> None:
+        self.view = None
+        self.memory.close()
+        if self.owner:
+            self.memory.unlink()
+
+    def __getitem__(self, key):
+        return self.view[key]
+
+    def __setitem__(self, key, value) -> None:
+        self.view[key] = value
+
+
+def write_locked(record, fields: dict, seq_field: str = "seq") -> None:
+    """Write ``fields`` into ``record`` behind its sequence counter (one writer per record)."""
+    record[seq_field] += 1  # odd: being written
+    for key, value in fields.items():
+        record[key] = value
+    record[seq_field] += 1
+
+
+def read_locked(record, seq_field: str = "seq", tries: int = 1000):
+    """A consistent copy of ``record`` (a numpy void or 0-d array), or None if the writer never let go
+    (it died mid-write)."""
+    for _ in range(tries):
+        before = int(record[seq_field])
+        if before % 2:
+            continue
+        copy = record.copy()
+        if int(record[seq_field]) == before:
+            return copy
+    return None
+
+
+def text(value) -> str:
+    """A fixed-size string field (a 0-d array or a scalar) as text, without its padding."""
+    return np.asarray(value).item().decode("utf-8", errors="replace")
+
+
+def encode(message: str, size: int = 400) -> bytes:
+    data = message.encode("utf-8")
+    return data[:size]
