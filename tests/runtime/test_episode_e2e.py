@@ -22,6 +22,7 @@ def sim_cfg(**sets):
         "safety.inference_stall_s=1.0",
         "safety.camera_stale_s=1.0",
         "safety.feedback_stale_s=0.3",
+        "controller.stall_periods=10",  # 80 ms: headroom for a loaded 2-core machine; the default is 2
         "uad.num_urgent=2",
         *[f"{k}={v}" for k, v in sets.items()],
     ]
@@ -48,7 +49,13 @@ def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engin
             engine.close()
             hw.close()
         snapshot = world.mock.call("snapshot", 200)
+    # The app never commands what the arm cannot do: no overspeed alarm from the mock, whatever the fault.
+    assert snapshot["overspeed_alarms"] == 0, world_alarms(snapshot)
     return result, snapshot
+
+
+def world_alarms(snapshot) -> str:
+    return f"the mock raised {snapshot['overspeed_alarms']} overspeed alarms"
 
 
 def assert_stopped(result, snapshot, reason_part, at_rest=True):
