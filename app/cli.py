@@ -113,6 +113,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="sleeping (default: T_VLM 130 ms, T_D 20 ms), tiny, or checkpoint (policy.checkpoint_dir)",
     )
     latency.add_argument("--json", action="store_true", help="print one JSON object")
+    servo = bench_sub.add_parser(
+        "servo",
+        help="servo period error, overruns and CPU from the mock's ServoJ arrival times: thread vs controller process",
+    )
+    _add_config_args(servo)
+    loads = ("idle", "inference", "full")
+    servo.add_argument("--load", nargs="+", choices=loads, default=list(loads),
+                       help="what runs beside the servo loop (default: all three)")  # fmt: skip
+    servo.add_argument("--servo", nargs="+", choices=("thread", "process"), default=["thread", "process"],
+                       help="where the servo loop runs (default: both; thread is the baseline)")  # fmt: skip
+    servo.add_argument("--realtime", choices=("on", "off", "both"), default="both",
+                       help="process mode with and/or without real-time scheduling (default: both)")  # fmt: skip
+    servo.add_argument("--seconds", type=float, default=10.0, help="episode length per run (default 10 s)")
+    servo.add_argument("--json", action="store_true", help="print one JSON object")
     remote = bench_sub.add_parser("remote", help="AAL and DBL local vs remote (gRPC, loopback) at 0, 5, 20 ms RTT")
     _add_config_args(remote)
     remote.add_argument("--seconds", type=float, default=5.0, help="episode length per setup (default 5 s)")
@@ -339,6 +353,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from app.remote.bench import main_remote_bench
 
         return main_remote_bench(args, cfg)
+    if args.bench == "servo":
+        from app.runtime.servo_bench import main_servo_bench
+
+        return main_servo_bench(args, cfg)
     if args.bench == "latency":
         from app.runtime.bench import main_latency_bench
 

@@ -231,8 +231,10 @@ class ControllerConfig:
     cpu: int | None = None  # pin the controller process to this CPU; null: any
     # More late ticks in a row than this (a tick later than 1.5 servo periods) is a fault.
     max_consecutive_overruns: int = field(default=3, metadata=_check(1, 100))
-    # The main process takes a controller whose heartbeat is older than this many servo periods as hung.
-    stall_periods: float = field(default=2.0, metadata=_check(1.0, 1000.0))
+    # The main process takes a controller whose heartbeat is older than this many servo periods as hung
+    # (while the arm moves). Above the overrun tolerance (3 late ticks of 1.5 periods), so late is not hung;
+    # a controller that dies is seen at once, whatever this is.
+    stall_periods: float = field(default=6.0, metadata=_check(1.0, 1000.0))
 
 
 @dataclass(frozen=True)

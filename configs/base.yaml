@@ -99,7 +99,8 @@ controller:                    # the servo loop's own process (owns the arm's co
   realtime_priority: 80        # SCHED_FIFO priority to ask for (1-99; 0: none); refused -> runs without, says so
   cpu: null                    # pin the controller process to this CPU (e.g. one isolated with isolcpus); null: any
   max_consecutive_overruns: 3  # more late ticks in a row (later than 1.5 servo periods) is a fault: controlled stop
-  stall_periods: 2             # the main process takes a controller silent this many servo periods as hung
+  stall_periods: 6             # silent this many servo periods while moving = hung (above the overrun tolerance);
+                               # a controller that dies is seen at once
 
 remote:                        # remote inference: `nova-uad serve` on a GPU host, policy.remote on the robot PC
   bind: 127.0.0.1:50051        # the server's interface:port (loopback by default; a LAN address to serve a robot PC)

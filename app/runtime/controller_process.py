@@ -175,6 +175,7 @@ class Controller:
         self.closing = False
         self._pending_session: tuple[int, int] | None = None
         self._stop_base = 0
+        self._offer_base = 0
         self.signalled: str | None = None  # SIGTERM or SIGHUP sent to this process alone
 
     def on_signal(self, signum, _frame) -> None:
@@ -317,16 +318,19 @@ class Controller:
             pass
 
     def rpc_start_session(self, session: int, stop_base: int) -> None:
-        """Start a servo session (an episode) as soon as this reply is sent."""
+        """Start a servo session (an episode) as soon as this reply is sent; its fields are reset before the
+        reply, so the main process never reads the previous session's rings as this one's."""
+        ex = self.ex
+        ex["session"], ex["finished"], ex["servo_active"] = session, 0, 1
+        ex["executed_count"] = ex["tick_count"] = 0
+        ex["need_chunk"], ex["current_chunk_id"], ex["current_left"] = 0, -1, 0
+        self._offer_base = int(ex["offer_seq"])  # offers from here on belong to this session
         self._pending_session = (session, stop_base)
 
     # ------------------------------------------------------------------ a servo session
     def run_session(self, session: int) -> None:
         ex = self.ex
-        ex["session"], ex["finished"], ex["servo_active"] = session, 0, 1
-        ex["executed_count"] = ex["tick_count"] = 0
-        ex["need_chunk"], ex["current_chunk_id"], ex["current_left"] = 0, -1, 0
-        offer_seen = int(ex["offer_seq"])
+        offer_seen = self._offer_base
         motion = MotionController(self.cfg, self.kinematics)
         loop = ServoLoop(self.cfg, self.arm, motion, _SharedGripper(ex))
         loop.recorder = _ExecutedRing(ex, loop.executed)
@@ -435,10 +439,15 @@ class ControllerProcess:
         self._session: ServoSession | None = None
         self._watcher: threading.Thread | None = None
         self._stop_lock = threading.Lock()
+        # Held while writing a chunk slot; close() takes it to unmap the block, so that an engine thread
+        # releasing late (a stalled chunk finishing after the episode) never writes into unmapped memory.
+        self.publish_lock = threading.Lock()
+        self.exchange_open = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerProcess:
         self.ex = x.Exchange.create(self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
+        self.exchange_open = True
         ctx = mp.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(target=controller_main, args=(self.cfg, self.ex.name, child_conn, os.getpid()),
@@ -476,7 +485,9 @@ class ControllerProcess:
         if self._watcher is not None:
             self._watcher.join(2.0)
         self._conn.close()
-        self.ex.close()
+        with self.publish_lock:
+            self.exchange_open = False
+            self.ex.close()
         self._proc = None
 
     def _kill(self) -> None:
@@ -505,8 +516,8 @@ class ControllerProcess:
 
     def state(self) -> ArmState:
         """The measured arm state the controller last published."""
-        if self.dead_reason is not None:
-            raise ControllerDied(self.dead_reason)
+        if self.dead_reason is not None or not self.exchange_open:
+            raise ControllerDied(self.dead_reason or "the controller process is closed")
         record = x.read_locked(self.ex["state"])
         if record is None:
             raise StaleFeedbackError("the controller process's state is being written")
@@ -534,7 +545,9 @@ class ControllerProcess:
 
     def request_stop(self, reason: str, fault: bool = False) -> None:
         """Brake whatever moves now (a set-up move or an episode) and send Stop()."""
-        with self._stop_lock:
+        with self._stop_lock, self.publish_lock:
+            if not self.exchange_open:
+                return
             self.ex["stop_reason"], self.ex["stop_fault"] = x.encode(reason), fault
             self.ex["stop_seq"] += 1
 
@@ -553,9 +566,9 @@ class ControllerProcess:
     def start_servo(self, recorder=None, gripper=None) -> ServoSession:
         """Run the servo loop in the controller for one episode; the session is the episode's view of it."""
         self._session_count += 1
+        self.call("start_session", self._session_count, int(self.ex["stop_seq"]))
         session = ServoSession(self, self._session_count, recorder, gripper)
         self._session = session
-        self.call("start_session", session.number, int(self.ex["stop_seq"]))
         return session
 
     # ------------------------------------------------------------------ the watcher thread
@@ -632,7 +645,6 @@ class ServoSession:
         self._handles: dict[int, object] = {}
         self._skips: dict[int, int] = {}
         self._offers = 0
-        self._publish_lock = threading.Lock()
         self._drain_lock = threading.Lock()
         self._executed_read = self._ticks_read = 0
         self._gripper_seen = int(self.ex["gripper_seq"])
@@ -654,26 +666,28 @@ class ServoSession:
     def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
         slot_index = self._offers % x.CHUNK_SLOTS
         self._offers += 1
-        slot = self.ex["chunks"][slot_index]
         self._handles[handle.chunk_id], self._skips[handle.chunk_id] = handle, skip
         for old in [k for k in self._handles if k < handle.chunk_id - x.CHUNK_SLOTS]:
             del self._handles[old], self._skips[old]
-        with self._publish_lock:
-            x.write_locked(slot, {
+        with self.controller.publish_lock:
+            x.write_locked(self.ex["chunks"][slot_index], {
                 "chunk_id": handle.chunk_id, "num_urgent": handle.num_urgent, "skip": skip, "request_ns": request_ns,
                 "q_reference": np.asarray(q_reference, dtype=float), "released": 0, "error": b"",
                 "urgent_release_ns": 0, "tail_release_ns": 0,
             })  # fmt: skip
-        handle.add_listener(lambda h: self._publish(slot, h))
+        handle.add_listener(lambda h: self._publish(slot_index, h))
         self.ex["offer_slot"] = slot_index
         self.ex["offer_seq"] += 1
 
-    def _publish(self, slot, handle) -> None:
+    def _publish(self, slot_index: int, handle) -> None:
         """The actions the handle has released so far into its slot (called on each release)."""
         actions, error = handle.snapshot()
         fields = {"urgent_release_ns": handle.times.urgent_release_ns, "tail_release_ns": handle.times.tail_release_ns,
                   "error": x.encode(error or "")}  # fmt: skip
-        with self._publish_lock:
+        with self.controller.publish_lock:
+            if not self.controller.exchange_open:
+                return  # the episode and its controller are gone
+            slot = self.ex["chunks"][slot_index]
             if int(slot["chunk_id"]) != handle.chunk_id:
                 return  # the slot holds a newer chunk already
             if actions is not None:

@@ -87,6 +87,8 @@ class ServoLoop:
         self.stopped_at_rest = False
         self.overruns = 0
         self.longest_overrun_run = 0
+        self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
+        self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
         self.finished = threading.Event()
@@ -207,9 +209,13 @@ class ServoLoop:
 
     def run(self) -> None:
         """The loop itself, on the calling thread, until a stop request or a fault; ends in a controlled stop."""
+        cpu0, wall0 = time.thread_time(), time.monotonic()
         try:
             state = self.arm.state()
             self.motion.reset(state.q_rad)
+            # Each tick sends the command computed in the previous one, first thing after the watchdogs, so
+            # that the ServoJ leaves on the clock whatever IK and Ruckig cost this tick (one period of delay).
+            self._pending = self.motion.tick()
             next_action_ns = 0
             waited = True  # the first action starts whenever it is available
             next_tick = time.monotonic()
@@ -224,6 +230,8 @@ class ServoLoop:
                     self.stop_reason, self.faulted = request
                     break
                 state = self._check_watchdogs()
+                sent, self._pending = self._pending, None
+                self._send(sent)
                 if now_ns >= next_action_ns:
                     if self._next_action(now_ns):
                         # Keep the action clock on its own grid: ticks only approximate T_act, and rounding
@@ -234,10 +242,9 @@ class ServoLoop:
                     else:
                         waited = True
                         self.motion.hold()
-                q = self.motion.tick()
-                self._send(q)
+                self._pending = self.motion.tick()
                 if self.after_tick is not None:
-                    self.after_tick(now_ns, state, q)
+                    self.after_tick(now_ns, state, sent)
                 next_tick += self.period_s
                 delay = next_tick - time.monotonic()
                 if delay > 0:
@@ -253,6 +260,7 @@ class ServoLoop:
             self.stop_reason, self.faulted = f"internal error {type(exc).__name__}: {exc}", True
         finally:
             self._controlled_stop()
+            self.cpu_s, self.wall_s = time.thread_time() - cpu0, time.monotonic() - wall0
             self.finished.set()
 
     def _await_fresh_feedback(self) -> None:
@@ -278,13 +286,14 @@ class ServoLoop:
 
     def _controlled_stop(self) -> None:
         """Decelerate within the limits while streaming, then Stop(); best effort when links are down."""
-        self.motion.hold()
+        self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
         deadline = time.monotonic() + BRAKE_TIMEOUT_S
         sending = self.arm.dashboard.connected
         next_tick = time.monotonic()
-        while sending and time.monotonic() < deadline and not self.motion.streamer.at_rest:
+        while sending and time.monotonic() < deadline and (self._pending is not None
+                                                           or not self.motion.streamer.at_rest):  # fmt: skip
             try:
-                q = self.motion.tick()
+                q, self._pending = (self._pending if self._pending is not None else self.motion.tick()), None
                 self._send(q)
             except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
                 sending = False

@@ -19,7 +19,7 @@ from app.runtime.tune_u import (
 )
 
 
-def _synthetic_observation(cfg: Config, seed: int = 0) -> dict:
+def synthetic_observation(cfg: Config, seed: int = 0) -> dict:
     import torch
 
     g = torch.Generator().manual_seed(seed)
@@ -35,7 +35,7 @@ def _synthetic_observation(cfg: Config, seed: int = 0) -> dict:
 
 def tune_num_urgent(cfg: Config, loaded, trials: int = 5) -> TuneResult:
     """Measure tail blocking for U = 1..S-1 with the real engine on this device (no arm motion)."""
-    obs = _synthetic_observation(cfg)
+    obs = synthetic_observation(cfg)
 
     engines: dict[int, InferenceEngine] = {}
 
@@ -125,12 +125,12 @@ def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None 
 class SimWorld:
     """The mock controller in a child process (the gripper and cameras are simulated by connect_hardware)."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, mock_realtime_priority: int = 0):
         from drivers.mock.controller import MockSettings
         from drivers.mock.process import MockProcess
 
         self.cfg = cfg
-        self.mock = MockProcess(MockSettings(firmware=cfg.robot.firmware,
+        self.mock = MockProcess(MockSettings(firmware=cfg.robot.firmware, realtime_priority=mock_realtime_priority,
                                              initial_joints_rad=tuple(cfg.robot.home_joints_rad)))  # fmt: skip
 
     def __enter__(self) -> SimWorld:

@@ -27,6 +27,7 @@ Faults are injected through the methods under "Fault injection".
 from __future__ import annotations
 
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -46,6 +47,9 @@ IDLE_AFTER_S = 0.1  # RUNNING falls back to ENABLE this long after the queue emp
 COLLISION_ALARM = 117
 OVERSPEED_ALARM = 25  # the mock's id for "joint speed over limit"; Dobot's own number is not in the reference
 PHYSICS_SUBSTEP_S = 0.002
+# Linux's SO_TIMESTAMPNS (= its SCM_TIMESTAMPNS; Python does not name it): the kernel stamps each
+# received segment, so arrival times do not carry this process's own scheduling and GIL delays.
+SO_TIMESTAMPNS = 35
 ARRIVALS_KEPT = 200_000  # ~25 minutes of ServoJ at 8 ms
 
 
@@ -65,6 +69,9 @@ class MockSettings:
     tracking_lag_s: float = 0.01  # first-order lag of the joints behind the controller's reference
     initial_joints_rad: tuple = (0.0, 0.0, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0)
     powered_on: bool = True
+    # SCHED_FIFO priority of the mock's process (MockProcess) in benches, so that a real controller's
+    # timely replies are what the app is measured against; 0: normal scheduling, as in tests.
+    realtime_priority: int = 0
     joint_limits_rad: list = field(default_factory=lambda: m.JOINT_LIMITS_RAD.tolist())
 
 
@@ -347,9 +354,14 @@ class MockController:
         buffer = ""
         conn.settimeout(0.2)
         try:
+            kernel_stamps = True
+            conn.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:
+            kernel_stamps = False
+        try:
             while not self._stop.is_set():
                 try:
-                    data = conn.recv(4096)
+                    data, arrived_ns = _receive(conn, kernel_stamps)
                 except TimeoutError:
                     continue
                 if not data:
@@ -360,7 +372,7 @@ class MockController:
                     if end < 0:
                         break
                     command, buffer = buffer[: end + 1].strip(), buffer[end + 1 :].lstrip(" ;\r\n")
-                    reply = self.handle(command, port=name).encode("ascii")
+                    reply = self.handle(command, port=name, arrived_ns=arrived_ns).encode("ascii")
                     if self._reply_delay_s:
                         time.sleep(self._reply_delay_s)
                     if self._duplicate_replies > 0:
@@ -374,9 +386,9 @@ class MockController:
                 self._dashboard_clients[name] = None
             _close(conn)
 
-    def handle(self, command: str, port: str = "dashboard") -> str:
-        """The reply text to one command."""
-        arrived = time.monotonic_ns()
+    def handle(self, command: str, port: str = "dashboard", arrived_ns: int | None = None) -> str:
+        """The reply text to one command (``arrived_ns``: when it reached the socket, else now)."""
+        arrived = arrived_ns or time.monotonic_ns()
         if not self.settings.tcp_mode:
             return m.NOT_TCP_MODE_TEXT
         try:
@@ -708,6 +720,18 @@ class MockController:
                 time.sleep(delay)
             else:
                 next_tick = time.monotonic()  # fell behind (loaded machine): do not burst
+
+
+def _receive(conn: socket.socket, kernel_stamps: bool) -> tuple[bytes, int]:
+    """(data, its arrival time on the monotonic clock): the kernel's receive stamp where it gives one."""
+    if not kernel_stamps:
+        return conn.recv(4096), time.monotonic_ns()
+    data, ancillary, _, _ = conn.recvmsg(4096, socket.CMSG_SPACE(16))
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+            seconds, nanoseconds = struct.unpack("qq", payload[:16])
+            return data, seconds * 1_000_000_000 + nanoseconds - (time.time_ns() - time.monotonic_ns())
+    return data, time.monotonic_ns()
 
 
 def _close(conn: socket.socket) -> None:

@@ -7,11 +7,17 @@ with the application under test.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 
 from drivers.mock.controller import MockController, MockSettings
 
 
 def _serve(settings: MockSettings, conn) -> None:
+    if settings.realtime_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+        except OSError:
+            pass  # runs with normal scheduling; the bench says what the controller process got
     mock = MockController(settings).start()
     conn.send((mock.dashboard_port, mock.feedback_port, mock.motion_port))
     try:

@@ -35,7 +35,8 @@ def test_enable_stream_servoj_and_qactual_follows(arm, mock):
     for i in range(1, 21):
         arm.servo_j(HOME + (target - HOME) * i / 20, 0.008, 50, 500)
         time.sleep(0.008)
-    assert wait_until(lambda: np.allclose(arm.state().q_rad, target, atol=1e-3))
+    # the joints lag the reference (the mock's tracking model): wait until they have settled on the target
+    assert wait_until(lambda: np.allclose(arm.state().q_rad, target, atol=1e-7))
     state = arm.state()
     assert state.mode in (p.MODE_RUNNING, p.MODE_ENABLE) and state.enabled and not state.error
     # the tool pose in the feedback is the kinematics' fk, in metres here

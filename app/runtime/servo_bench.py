@@ -1,0 +1,187 @@
+"""`nova-uad bench servo`: the servo loop's timing as the controller sees it, thread versus process.
+
+Each run is one episode on a fresh mock (sleeping stand-in policy, so the episode itself asks little
+of the CPU) with a load beside it in the main process:
+
+- ``idle``: nothing else; cameras at 5 fps, no recording;
+- ``inference``: the tiny pi0.5 sampling chunks back to back in the main process (its mean chunk
+  time is reported, so an isolated servo loop that starves inference shows up);
+- ``full``: the same, plus the two synthetic cameras at 30 fps and the Rerun recorder writing.
+
+The servo loop runs either as a thread of the main process (``thread``, the baseline) or in the
+controller process, with and without real-time scheduling. The mock itself runs at SCHED_FIFO 90
+where granted (a real controller has its own real-time CPU), and stamps each ServoJ with the
+kernel's receive time. The figures come from the mock's own
+arrival times of ServoJ, not from the loop's clock: period error = |arrival interval - servo
+period| (p50, p99, max), overruns = intervals longer than 1.5 periods. The first half second of
+streaming and the controlled stop at the end are left out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.config import Config
+from app.runtime.episode import EpisodeRunner, connect_hardware
+from app.runtime.servo_loop import OVERRUN_PERIODS
+from app.runtime.session import SimWorld, build_engine, synthetic_observation
+
+LOADS = ("idle", "inference", "full")
+SLEEPING_TIMES_S = (0.130, 0.020)
+SETTLE_S = 0.5
+IDLE_CAMERA_FPS = 5
+# The mock stands for a controller with its own real-time CPU: above the controller process, so its
+# replies (which each ServoJ waits for) and its arrival stamps do not wait behind the load.
+MOCK_REALTIME_PRIORITY = 90
+
+
+class BackToBackSampler:
+    """The tiny pi0.5 sampling whole chunks one after the other on its engine's worker thread."""
+
+    def __init__(self, cfg: Config, loaded):
+        from app.policy.engine import EngineSettings, InferenceEngine
+
+        vanilla = dataclasses.replace(cfg, uad=dataclasses.replace(cfg.uad, mode="vanilla"))
+        self.engine = InferenceEngine(loaded, EngineSettings.from_config(vanilla), cfg.policy.features.action_layout)
+        self.observation = synthetic_observation(cfg)
+        self.chunk_s: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-sampler", daemon=True)
+
+    def start(self) -> BackToBackSampler:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            start = time.monotonic()
+            self.engine.start_chunk(self.observation).wait_all(timeout=60)
+            self.chunk_s.append(time.monotonic() - start)
+
+    def stop(self) -> float:
+        """Mean chunk time in ms."""
+        self._stop.set()
+        self._thread.join(60)
+        self.engine.close()
+        return 1e3 * float(np.mean(self.chunk_s)) if self.chunk_s else float("nan")
+
+
+def _run_cfg(cfg: Config, load: str, realtime: bool) -> Config:
+    fps = 30 if load == "full" else IDLE_CAMERA_FPS
+    cameras = tuple(dataclasses.replace(c, fps=fps) for c in cfg.cameras)
+    controller = cfg.controller if realtime else dataclasses.replace(cfg.controller, realtime_priority=0)
+    logging = dataclasses.replace(cfg.logging, rerun=load == "full")
+    uad = dataclasses.replace(cfg.uad, mode="uad", num_urgent=2 if cfg.uad.num_urgent == "auto" else cfg.uad.num_urgent)
+    return dataclasses.replace(cfg, cameras=cameras, controller=controller, logging=logging, uad=uad)
+
+
+def period_figures(arrivals_ns, period_s: float) -> dict:
+    intervals = np.diff(np.asarray(arrivals_ns, dtype=np.int64)) / 1e9
+    if intervals.size == 0:
+        return {"p50_err_ms": float("nan"), "p99_err_ms": float("nan"), "max_err_ms": float("nan"), "overruns": 0,
+                "intervals": 0}  # fmt: skip
+    error_ms = np.abs(intervals - period_s) * 1e3
+    return {
+        "p50_err_ms": float(np.percentile(error_ms, 50)),
+        "p99_err_ms": float(np.percentile(error_ms, 99)),
+        "max_err_ms": float(error_ms.max()),
+        "overruns": int(np.count_nonzero(intervals > OVERRUN_PERIODS * period_s)),
+        "intervals": int(intervals.size),
+    }
+
+
+def run_one(cfg: Config, loaded, servo: str, load: str, realtime: bool, seconds: float, runs_dir: Path) -> dict:
+    run_cfg = _run_cfg(cfg, load, realtime)
+    sampler = None
+    with SimWorld(run_cfg, mock_realtime_priority=MOCK_REALTIME_PRIORITY) as world:
+        world_cfg = world.config()
+        engine, params = build_engine(world_cfg, None, SLEEPING_TIMES_S, log=lambda *_: None)
+        hw = connect_hardware(world_cfg, SimWorld.synthetic_factory, servo=servo)
+        try:
+            if load != "idle":
+                sampler = BackToBackSampler(world_cfg, loaded).start()
+            started_ns = time.monotonic_ns()
+            result = EpisodeRunner(world_cfg, engine, hw, "press the button", runs_dir, params).run(seconds)
+        finally:
+            chunk_ms = sampler.stop() if sampler is not None else None
+            engine.close()
+            hw.close()
+        servoj = world.mock.call("arrivals", "servoj", started_ns)
+        alarms = world.mock.call("alarms")
+    # streaming until the time limit (the controlled stop's ticks are braking, not the timing measured)
+    steady = [t for t in servoj if servoj[0] + SETTLE_S * 1e9 <= t <= started_ns + seconds * 1e9] if servoj else []
+    granted = servo == "process" and result.controller["realtime_granted"]
+    row = {"servo": servo, "load": load, "realtime": bool(granted), "scheduling": result.controller["realtime"],
+           "period_target_ms": run_cfg.robot.servo_period_s * 1e3}  # fmt: skip
+    row.update(period_figures(steady, run_cfg.robot.servo_period_s))
+    row.update(cpu_percent=result.controller["cpu_percent"], chunk_ms=chunk_ms, stop_reason=result.stop_reason,
+               overspeed_alarms=len(alarms))  # fmt: skip
+    return row
+
+
+def run_servo_bench(cfg: Config, loads, servos, realtime: str, seconds: float) -> dict:
+    from app.policy.loading import load_policy
+    from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
+
+    loaded = None
+    if any(load != "idle" for load in loads):
+        ckpt = make_tiny_policy(Path(tempfile.mkdtemp(prefix="nova-uad-bench-servo-")), cfg)
+        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(
+            cfg.policy, checkpoint_dir=str(ckpt), tokenizer_dir=str(ckpt / TOKENIZER_SUBDIR)))  # fmt: skip
+        loaded = load_policy(cfg.policy)
+    variants = []
+    for servo in servos:
+        if servo == "thread":
+            variants.append(("thread", False))
+        else:
+            variants += [("process", rt) for rt in ((True, False) if realtime == "both" else (realtime == "on",))]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="nova-uad-bench-servo-runs-") as runs:
+        for load in loads:
+            for servo, rt in variants:
+                rows.append(run_one(cfg, loaded, servo, load, rt, seconds, Path(runs)))
+    return {"runs": rows}
+
+
+def target_lines(rows: list[dict]) -> list[str]:
+    """The issue's targets under the full load, each met or not."""
+    full = {(r["servo"], r["realtime"]): r for r in rows if r["load"] == "full"}
+    process, thread = full.get(("process", True)), full.get(("thread", False))
+    if process is None:
+        return ["targets: need a full-load run in process mode with real-time scheduling granted"]
+    lines = [f"full, process, real-time: p99 error {process['p99_err_ms']:.3f} ms <= 0.3 ms: "
+             f"{'met' if process['p99_err_ms'] <= 0.3 else 'NOT met'}; overruns {process['overruns']} == 0: "
+             f"{'met' if process['overruns'] == 0 else 'NOT met'}"]  # fmt: skip
+    if thread is not None:
+        ratio = thread["p99_err_ms"] / process["p99_err_ms"] if process["p99_err_ms"] > 0 else float("inf")
+        lines.append(f"p99 error thread / process {ratio:.2f}x >= 2x: {'met' if ratio >= 2 else 'NOT met'}")
+        if thread["chunk_ms"] and process["chunk_ms"]:
+            change = process["chunk_ms"] / thread["chunk_ms"] - 1.0
+            lines.append(f"chunk time process vs thread {100 * change:+.1f}% (within 10%): "
+                         f"{'met' if abs(change) <= 0.10 else 'NOT met'}")  # fmt: skip
+    return lines
+
+
+def main_servo_bench(args, cfg: Config) -> int:
+    result = run_servo_bench(cfg, args.load, args.servo, args.realtime, args.seconds)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"bench servo: {args.seconds:.0f} s per run on the mock; figures from the mock's ServoJ arrival times")
+    print(f"{'load':<10}{'servo':<9}{'rt':<4}{'p50 err':>9}{'p99 err':>9}{'max err':>9}{'overruns':>9}"
+          f"{'cpu %':>7}{'chunk ms':>10}")  # fmt: skip
+    for r in result["runs"]:
+        chunk = f"{r['chunk_ms']:.1f}" if r["chunk_ms"] is not None else "-"
+        print(f"{r['load']:<10}{r['servo']:<9}{'yes' if r['realtime'] else 'no':<4}{r['p50_err_ms']:>9.3f}"
+              f"{r['p99_err_ms']:>9.3f}{r['max_err_ms']:>9.3f}{r['overruns']:>9}{r['cpu_percent']:>7.1f}"
+              f"{chunk:>10}")  # fmt: skip
+    for line in target_lines(result["runs"]):
+        print(line)
+    return 0
