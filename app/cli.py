@@ -199,6 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_calibration_arguments(sub)
 
+    from drivers.gripper.cli import add_arguments as add_gripper_arguments
+
+    add_gripper_arguments(sub)
+
     from drivers.mock.standalone import add_arguments
 
     mock = sub.add_parser(
@@ -323,6 +327,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def cmd_gripper(args: argparse.Namespace) -> int:
+    from drivers.gripper.cli import run
+
+    return run(args)
+
+
 def cmd_mock(args: argparse.Namespace) -> int:
     from drivers.mock.standalone import run
 
@@ -366,6 +376,7 @@ COMMANDS = {
     "report": cmd_report,
     "calibrate": cmd_calibrate,
     "serve": cmd_serve,
+    "gripper": cmd_gripper,
 }
 
 

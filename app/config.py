@@ -108,35 +108,55 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
-class CanGripperProfile:
-    """The CAN frame layout of a gripper: ids, byte order and scaling (data, not code).
+class CanopenGripperConfig:
+    """A CiA 402 gripper through ``canopen``: its EDS/DCF and how the app drives it.
 
-    Command frame (id ``command_id + node_id``): byte 0 opcode (1 move, 2 status request),
-    bytes 1-2 position, byte 3 speed, byte 4 force. Status frame (id ``status_id + node_id``):
-    byte 0 flags (bit0 moving, bit1 object held, bit7 fault), bytes 1-2 position, byte 3 force.
+    Open and close are fractions of the stroke (0 closed, 1 open) between the raw positions
+    ``stroke_raw`` (default: the software position limits 0x607D read from the node); speed is a
+    fraction of the max profile velocity 0x607F, force a fraction of the rated torque (the
+    ``force_index`` object in per mille, CiA 402's 0x6072 max torque unless the vendor names another).
     """
 
-    name: str = "generic-can-gripper"
-    # The vendor document this layout was taken from, or why none could be checked.
-    source: str = "unverified: no vendor CAN document was available; check against your gripper's manual"
-    command_id: int = field(default=0x200, metadata=_check(0, 0x7FF))
-    status_id: int = field(default=0x180, metadata=_check(0, 0x7FF))
-    byte_order: Literal["little", "big"] = "little"
-    position_full_scale: int = field(default=1000, metadata=_check(1, 65535))  # raw value when fully open
-    speed_full_scale: int = field(default=100, metadata=_check(1, 255))
-    force_full_scale: int = field(default=100, metadata=_check(1, 255))
+    eds_file: str = "drivers/gripper/generic_cia402_gripper.eds"  # relative: to the repository root
+    heartbeat_period_s: float = field(default=0.05, metadata=_check(0.001, 65.0))  # written to the node's 0x1017
+    heartbeat_timeout_s: float = field(default=0.25, metadata=_check(0.0, 65.0, lo_open=True))
+    stroke_raw: tuple[int, int] | None = None  # [closed, open] raw positions; null: 0x607D [min, max]
+    speed_fraction: float = field(default=1.0, metadata=_check(0.0, 1.0, lo_open=True))
+    force_fraction: float = field(default=0.5, metadata=_check(0.0, 1.0, lo_open=True))
+    force_index: int = field(default=0x6072, metadata=_check(0x2000, 0x6FFF))
+    holding_statusword_bit: int = field(default=11, metadata=_check(0, 15))  # set while an object is held
 
 
 @dataclass(frozen=True)
 class GripperConfig:
-    kind: Literal["can", "tool_do", "none"] = "none"
+    kind: Literal["canopen", "tool_do", "none"] = "none"
     can_interface: str = "virtual"
     can_channel: str = "nova-uad-gripper"
     can_bitrate: int = field(default=1_000_000, metadata=_check(10_000, 1_000_000))
-    node_id: int = field(default=1, metadata=_check(0, 0x7F))
+    node_id: int = field(default=1, metadata=_check(1, 127))
+    # Longest wait for an SDO answer or a set-point acknowledge, and the oldest status PDO accepted.
     reply_timeout_s: float = field(default=0.1, metadata=_check(0.0, 5.0, lo_open=True))
     tool_do_index: int = field(default=1, metadata=_check(1, 2))  # kind tool_do: which tool output closes it
-    can_profile: CanGripperProfile = CanGripperProfile()
+    canopen: CanopenGripperConfig = CanopenGripperConfig()
+
+    def eds_path(self) -> Path:
+        path = Path(self.canopen.eds_file)
+        return path if path.is_absolute() else REPO_ROOT / path
+
+
+def _validate_gripper(g: GripperConfig, refuse) -> None:
+    if g.kind != "canopen":
+        return
+    c = g.canopen
+    if not g.eds_path().is_file():
+        refuse("gripper.canopen.eds_file", f"{g.eds_path()} is not a file (the gripper's EDS or DCF)")
+    if c.heartbeat_timeout_s <= c.heartbeat_period_s:
+        refuse(
+            "gripper.canopen.heartbeat_timeout_s",
+            f"{c.heartbeat_timeout_s} s must exceed heartbeat_period_s {c.heartbeat_period_s} s",
+        )
+    if c.stroke_raw is not None and c.stroke_raw[0] == c.stroke_raw[1]:
+        refuse("gripper.canopen.stroke_raw", f"closed and open positions are both {c.stroke_raw[0]}")
 
 
 @dataclass(frozen=True)
@@ -616,6 +636,7 @@ def validate(cfg: Config, origins: dict | None = None, src: str = "<config>") ->
         if cam not in names:
             refuse(f"policy.features.images.{key}", f"camera {cam!r} is not in cameras ({', '.join(names) or 'none'})")
     _validate_layout(p, refuse)
+    _validate_gripper(cfg.gripper, refuse)
 
     for name, cal in cfg.camera_calibration.items():
         if name not in names:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import REPO_ROOT, Config
+from drivers.gripper.doctor import check_canopen_gripper
 
 LEROBOT_VERSION = "0.6.1"
 MIN_FREE_DISK_BYTES = 5 * 1024**3  # an hour of JPEG frames from two cameras, with margin
@@ -101,5 +102,6 @@ def run_checks(cfg: Config, timeout_s: float = 1.0) -> list[Check]:
     checks.append(check_port("robot feedback", r.address, r.feedback_port, timeout_s))
     if r.firmware == "v3":
         checks.append(check_port("robot motion (V3)", r.address, r.motion_port, timeout_s))
+    checks += check_canopen_gripper(cfg.gripper, timeout_s)
     checks.append(check_disk(cfg.logging.run_dir))
     return checks

@@ -35,22 +35,22 @@ robot:
 cameras: []                    # list of {name, source, width, height, fps}; see sim.yaml / real.yaml
 
 gripper:
-  kind: none                   # can | tool_do | none
-  can_interface: virtual       # python-can interface: virtual (mock), socketcan, slcan
+  kind: none                   # canopen (a CiA 402 node) | tool_do | none
+  can_interface: virtual       # python-can interface: virtual (the mock's node, in-process), socketcan, slcan
   can_channel: nova-uad-gripper
   can_bitrate: 1000000         # bit/s
-  node_id: 1                   # gripper's CAN node id
-  reply_timeout_s: 0.1         # a gripper that does not answer within this raises
+  node_id: 1                   # the gripper's CANopen node id (1..127)
+  reply_timeout_s: 0.1         # longest wait for an SDO answer or set-point acknowledge; oldest status PDO accepted
   tool_do_index: 1             # kind tool_do: the tool digital output that closes the gripper
-  can_profile:                 # CAN frame layout (see app/config.py CanGripperProfile for the bytes)
-    name: generic-can-gripper
-    source: "unverified: no vendor CAN document was available; check against your gripper's manual"
-    command_id: 0x200          # command frames go to command_id + node_id
-    status_id: 0x180           # status frames come from status_id + node_id
-    byte_order: little
-    position_full_scale: 1000  # raw position when fully open
-    speed_full_scale: 100
-    force_full_scale: 100
+  canopen:                     # kind canopen: CiA 402 profile position mode through the `canopen` library
+    eds_file: drivers/gripper/generic_cia402_gripper.eds  # your gripper's EDS/DCF (relative: to the repo root)
+    heartbeat_period_s: 0.05   # written to the node's producer heartbeat time 0x1017
+    heartbeat_timeout_s: 0.25  # no heartbeat for this long: the gripper worker reports an error
+    stroke_raw: null           # [closed, open] raw positions; null: software position limits 0x607D [min, max]
+    speed_fraction: 1.0        # of the max profile velocity 0x607F
+    force_fraction: 0.5        # grip force, of the rated torque (force_index in per mille)
+    force_index: 0x6072        # the force-limit object: CiA 402 max torque, or the vendor's force object
+    holding_statusword_bit: 11 # statusword bit set while an object is held (402: internal limit active)
 
 policy:
   checkpoint_dir: models/tiny-pi05       # local directory of a saved PI05Policy (never downloaded)

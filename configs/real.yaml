@@ -24,7 +24,7 @@ cameras:
     fps: 30
 
 gripper:
-  kind: can
+  kind: canopen
   can_interface: socketcan     # USB-CAN adapter (deploy/robot-pc brings up can0)
   can_channel: can0
   can_bitrate: 1000000

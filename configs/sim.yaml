@@ -11,9 +11,12 @@ cameras:
   - {name: wrist, source: synthetic, width: 224, height: 224, fps: 30}
 
 gripper:
-  kind: can
+  kind: canopen
   can_interface: virtual       # python-can's in-process virtual bus (no vcan on these kernels)
   can_channel: nova-uad-gripper
+  reply_timeout_s: 0.5         # a loaded 2-core machine delays the mock's node; real.yaml keeps base's
+  canopen:
+    heartbeat_timeout_s: 1.0
 
 policy:
   features:

@@ -93,7 +93,7 @@ def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
     python-can's ``virtual`` interface is simulated in this process too (that bus is in-process), so
     the sim config works against `nova-uad episode --mock` and a standalone `nova-uad mock` alike.
     """
-    from drivers.gripper.can_gripper import CanGripper, ToolDoGripper
+    from drivers.gripper.factory import open_gripper
 
     arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
     arm.connect()
@@ -119,15 +119,7 @@ def connect_hardware(cfg: Config, synthetic_factory=None) -> Hardware:
         cameras[c.name] = CameraStream(
             c.name, open_camera(c.name, c.source, c.width, c.height, c.fps, factory), cfg.safety.camera_stale_s
         ).start()
-    gripper = simulated = None
-    if cfg.gripper.kind == "can":
-        if cfg.gripper.can_interface == "virtual":
-            from drivers.mock.gripper import MockCanGripper
-
-            simulated = MockCanGripper(cfg.gripper).start()
-        gripper = GripperWorker(CanGripper(cfg.gripper)).start()
-    elif cfg.gripper.kind == "tool_do":
-        gripper = GripperWorker(ToolDoGripper(arm, cfg.gripper.tool_do_index)).start()
+    gripper, simulated = open_gripper(cfg.gripper, arm)
     return Hardware(arm, kinematics, cameras, gripper, simulated)
 
 

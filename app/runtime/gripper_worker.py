@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 
-from drivers.gripper.can_gripper import GripperFault, GripperTimeout
+from drivers.gripper.base import GripperFault, GripperTimeout
 
 MIN_CHANGE = 0.02  # fraction of the stroke worth a new command
 STATUS_EVERY_S = 0.1
