@@ -219,10 +219,12 @@ class Cia402Gripper:
         """Walk the CiA 402 state machine to OPERATION ENABLED (canopen's BaseNode402)."""
         self._check_status_fresh()
         if self.node.is_faulted():
-            raise GripperFault(f"{self.label}: in FAULT, {describe_error(self._error_code())}; reset it first")
+            raise GripperSetupError(
+                f"{self.label}: in FAULT, {describe_error(self._error_code())}; `nova-uad gripper reset` clears it"
+            )
         try:
             self.node.state = "OPERATION ENABLED"
-        except (RuntimeError, ValueError) as exc:
+        except (RuntimeError, ValueError, can.CanError) as exc:
             raise GripperSetupError(
                 f"{self.label}: did not reach OPERATION ENABLED from {self.node.state} "
                 f"(statusword 0x{self.node.statusword:04X}): {exc}"
