@@ -85,18 +85,19 @@ def describe_error(code: int, register: int | None = None) -> str:
 
 
 def pdo_layout(node: canopen.RemoteNode) -> dict[str, tuple]:
-    """The enabled PDOs as {name: (COB-ID, ((index, subindex, bits), ...))}."""
-    layout = {}
-    for pdo in (*node.rpdo.map.values(), *node.tpdo.map.values()):
-        if pdo.enabled:
-            layout[pdo.name] = (pdo.cob_id, tuple((v.index, v.subindex, v.length) for v in pdo.map))
-    return layout
+    """Every PDO as {name: (enabled, COB-ID, ((index, subindex, bits), ...))}."""
+    return {
+        pdo.name: (pdo.enabled, pdo.cob_id, tuple((v.index, v.subindex, v.length) for v in pdo.map))
+        for pdo in (*node.rpdo.map.values(), *node.tpdo.map.values())
+    }
 
 
-def _format_layout(entries: tuple | None) -> str:
-    if entries is None:
-        return "disabled"
-    return "[" + ", ".join(f"0x{i:04X}:{s:02X}/{b}" for i, s, b in entries[1]) + "]"
+def _format_layout(layout: tuple | None) -> str:
+    if layout is None:
+        return "nothing"
+    enabled, cob_id, entries = layout
+    mapped = ", ".join(f"0x{i:04X}:{s:02X}/{b}" for i, s, b in entries)
+    return f"{'' if enabled else 'disabled '}COB-ID 0x{cob_id:X} [{mapped}]"
 
 
 def open_network(cfg: GripperConfig) -> canopen.Network:
