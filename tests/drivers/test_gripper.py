@@ -121,6 +121,34 @@ def test_fault_and_fault_reset(gripper, sim):
     assert not gripper.status().fault
 
 
+def test_second_bring_up_of_a_node_left_operational_and_enabled(cfg, gripper, sim):
+    gripper.enable()
+    gripper.move(0.3)
+    wait_until_at_rest(gripper)
+    gripper.close()
+    assert sim.nmt_state == "OPERATIONAL" and sim.state == "OPERATION ENABLED"
+    again = Cia402Gripper(cfg)  # PDO parameters go through PRE-OPERATIONAL again
+    try:
+        again.enable()
+        assert again.status().position == pytest.approx(0.3, abs=1e-3)
+        again.move(0.6)
+        assert wait_until_at_rest(again).position == pytest.approx(0.6, abs=1e-3)
+    finally:
+        again.close()
+
+
+def test_node_in_fault_at_start_names_the_code_and_is_reset(cfg, sim):
+    sim.inject_fault(0x5530)
+    gripper = Cia402Gripper(cfg)
+    try:
+        with pytest.raises(GripperSetupError, match="in FAULT, 0x5530 EEPROM.*nova-uad gripper reset"):
+            gripper.enable()
+        gripper.reset_fault()
+        assert gripper.status().state == "OPERATION ENABLED"
+    finally:
+        gripper.close()
+
+
 def test_fault_bit_alone_reports_the_error_code(gripper, sim):
     gripper.enable()
     sim.node.emcy.send = lambda *a, **k: None  # a node that sets the fault bit and 0x603F but sends no EMCY
