@@ -73,6 +73,7 @@ ABORT_READ_ONLY = 0x06010002
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_DEVICE_STATE = 0x08000022  # data cannot be transferred because of the present device state
 ERROR_REGISTER_GENERIC = 0x01
+AT_POSITION_RAW = 0.5  # closer than half a position unit is there
 
 
 class MockCia402Gripper:
@@ -85,9 +86,9 @@ class MockCia402Gripper:
         eds_path: str | Path,
         *,
         initial_position_raw: int | None = None,
-        tick_s: float = 0.002,
+        tick_s: float = 0.005,
     ):
-        self.channel, self.node_id, self.tick_s = channel, node_id, tick_s
+        self.channel, self.tick_s = channel, tick_s
         self.node = canopen.LocalNode(node_id, str(eds_path))
         limits = self.node.object_dictionary[0x607D]
         self.min_raw, self.max_raw = int(limits[1].default), int(limits[2].default)
@@ -157,11 +158,11 @@ class MockCia402Gripper:
 
     @property
     def silent(self) -> bool:
+        """Bus silence: no heartbeat, no PDO, no SDO answer (a node that lost power or its bus)."""
         return self._silent
 
     @silent.setter
     def silent(self, value: bool) -> None:
-        """Bus silence: no heartbeat, no PDO, no SDO answer (a node that lost power or its bus)."""
         if value == self._silent:
             return
         self._silent = value
@@ -190,7 +191,7 @@ class MockCia402Gripper:
     def holding(self) -> bool:
         return (
             self.object_at_raw is not None
-            and abs(self.position_raw - self.object_at_raw) < 0.5
+            and abs(self.position_raw - self.object_at_raw) < AT_POSITION_RAW
             and self.target_raw < self.object_at_raw
         )
 
@@ -202,7 +203,7 @@ class MockCia402Gripper:
             if self.state == "OPERATION ENABLED":
                 if self.holding:
                     word |= SW_INTERNAL_LIMIT
-                elif abs(self.target_raw - self.position_raw) < 0.5:
+                elif abs(self.target_raw - self.position_raw) < AT_POSITION_RAW:
                     word |= SW_TARGET_REACHED
                 if self.setpoint_ack:
                     word |= SW_SETPOINT_ACK
@@ -276,7 +277,8 @@ class MockCia402Gripper:
                 return
             if rising & CW_NEW_SETPOINT and self._value(0x6060) == PROFILE_POSITION:
                 target = self._value(0x607A) + (self.target_raw if word & CW_RELATIVE else 0)
-                if word & CW_CHANGE_SET_IMMEDIATELY or abs(self.target_raw - self.position_raw) < 0.5:
+                # without bit 5 a set-point during a move is dropped: this node has no set-point buffer
+                if word & CW_CHANGE_SET_IMMEDIATELY or abs(self.target_raw - self.position_raw) < AT_POSITION_RAW:
                     self.target_raw = float(min(max(target, self.min_raw), self.max_raw))
                 self.setpoint_ack = True
             elif not word & CW_NEW_SETPOINT:
