@@ -86,7 +86,7 @@ class MockCia402Gripper:
         eds_path: str | Path,
         *,
         initial_position_raw: int | None = None,
-        tick_s: float = 0.005,
+        tick_s: float = 0.01,
     ):
         self.channel, self.tick_s = channel, tick_s
         self.node = canopen.LocalNode(node_id, str(eds_path))
