@@ -269,6 +269,8 @@ class Cia402Gripper:
             try:
                 for pdo in {self.node.rpdo_pointers[i].pdo_parent for i in carried} - {control_pdo}:
                     pdo.transmit()
+                # the handshake: the previous set-point's acknowledge has to be gone before the next edge
+                self._wait_for_status(lambda: not self.node.statusword & SW_SETPOINT_ACK, "set-point acknowledge reset")
                 seen = self._status_count
                 self.node.controlword = State402.CW_OPERATION_ENABLED | CW_NEW_SETPOINT | CW_CHANGE_SET_IMMEDIATELY
                 self._wait_for_status(lambda: self._status_count > seen and self.node.statusword & SW_SETPOINT_ACK,
