@@ -13,6 +13,7 @@ from app.runtime.gripper_worker import GripperWorker
 from drivers.gripper.base import GripperFault, GripperSetupError, GripperTimeout
 from drivers.gripper.cia402 import Cia402Gripper, describe_error, scan
 from drivers.gripper.doctor import check_canopen_gripper, state_of
+from drivers.gripper.factory import open_gripper
 from drivers.mock.gripper import MockCia402Gripper
 
 HEARTBEAT_TIMEOUT_S = 0.3
@@ -89,6 +90,29 @@ def test_close_on_an_object_holds_it_at_the_force_limit(gripper, sim):
     assert held.force == pytest.approx(0.3) and sim.node.sdo[0x6072].raw == 300
     gripper.move(1.0)  # opening lets go
     assert not wait_until_at_rest(gripper).holding
+
+
+def test_back_to_back_set_points_are_each_acknowledged(gripper, sim):
+    gripper.enable()
+    for target in (0.2, 0.8, 0.4, 0.6, 0.5):  # the worker's pattern: a new target before the last is reached
+        assert gripper.move(target).state == "OPERATION ENABLED"
+    assert wait_until_at_rest(gripper).position == pytest.approx(0.5, abs=1e-3)
+
+
+def test_open_gripper_runs_the_configured_gripper_in_its_worker(cfg):
+    worker, simulated = open_gripper(cfg, arm=None)
+    try:
+        assert simulated is not None and simulated.state == "OPERATION ENABLED"
+        worker.set_target(0.0)
+        deadline = time.monotonic() + 3.0
+        while worker.position > 1e-3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert worker.position == pytest.approx(0.0, abs=1e-3) and worker.error is None
+    finally:
+        worker.stop()
+        worker.gripper.close()
+        simulated.stop()
+    assert open_gripper(dataclasses.replace(cfg, kind="none"), arm=None) == (None, None)
 
 
 def test_commands_use_pdos_only(cfg, gripper, sim):
