@@ -119,14 +119,18 @@ def connect_hardware(cfg: Config, synthetic_factory=None, servo: str = "process"
         from app.runtime.session import SimWorld
 
         synthetic_factory = SimWorld.synthetic_factory
-    factory = synthetic_factory(arm, kinematics) if synthetic_factory else None
-    cameras = {}
-    for c in cfg.cameras:
-        cameras[c.name] = CameraStream(
-            c.name, open_camera(c.name, c.source, c.width, c.height, c.fps, factory), cfg.safety.camera_stale_s
-        ).start()
-    gripper, simulated = open_gripper(cfg.gripper, arm)
-    return Hardware(arm, kinematics, cameras, gripper, simulated)
+    hw = Hardware(arm, kinematics, {}, None)
+    try:  # a camera or gripper that fails to open closes what is already open (the arm first of all)
+        factory = synthetic_factory(arm, kinematics) if synthetic_factory else None
+        for c in cfg.cameras:
+            hw.cameras[c.name] = CameraStream(
+                c.name, open_camera(c.name, c.source, c.width, c.height, c.fps, factory), cfg.safety.camera_stale_s
+            ).start()
+        hw.gripper, hw.simulated_gripper = open_gripper(cfg.gripper, arm)
+    except BaseException:
+        hw.close()
+        raise
+    return hw
 
 
 def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict, np.ndarray, dict]:
