@@ -159,7 +159,8 @@ class _ExecutedRing:
         entry = self._ex["executed"][count % x.EXECUTED_RING]
         entry["chunk_id"], entry["index"], entry["available_ns"] = record.chunk_id, record.index, record.available_ns
         entry["kind"] = x.KIND_URGENT if kind == "urgent" else x.KIND_TAIL
-        entry["start_ns"], entry["action"] = now_ns, action
+        entry["due_ns"], entry["start_ns"], entry["request_ns"] = record.due_ns, record.start_ns, record.request_ns
+        entry["action"] = action
         self._ex["executed_count"] = count + 1
 
 
@@ -633,6 +634,7 @@ class ServoSession:
         self.action_period_ns = int(round(1e9 / cfg.policy.action_rate_hz))
         self.executed: list[ExecutedAction] = []
         self.tick_ns: list[int] = []
+        self.tick_q_command: list[np.ndarray] = []  # the ServoJ sent at each tick (braking included)
         self.need_chunk = _Flag(self.ex)
         self.finished = threading.Event()
         self.stop_reason: str | None = None
@@ -730,7 +732,8 @@ class ServoSession:
             for i in range(self._executed_read, count):
                 e = ex["executed"][i % x.EXECUTED_RING]
                 kind = "urgent" if int(e["kind"]) == x.KIND_URGENT else "tail"
-                self.executed.append(ExecutedAction(int(e["chunk_id"]), int(e["index"]), int(e["available_ns"]), kind))
+                self.executed.append(ExecutedAction(int(e["chunk_id"]), int(e["index"]), int(e["available_ns"]), kind,
+                                                    int(e["due_ns"]), int(e["start_ns"]), int(e["request_ns"])))
                 if self.recorder is not None:
                     self.recorder.executed(int(e["start_ns"]), np.array(e["action"]), kind)
             self._executed_read = max(self._executed_read, count)
@@ -738,6 +741,7 @@ class ServoSession:
             for i in range(max(self._ticks_read, ticks - x.TICK_RING), ticks):
                 t = ex["ticks"][i % x.TICK_RING]
                 self.tick_ns.append(int(t["tick_ns"]))
+                self.tick_q_command.append(np.array(t["q_command"]))
                 if self.recorder is not None and i % JOINT_LOG_EVERY == 0:
                     self.recorder.joints(int(t["tick_ns"]), np.array(t["q_measured"]), np.array(t["q_command"]))
             self._ticks_read = max(self._ticks_read, ticks)

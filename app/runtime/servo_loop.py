@@ -82,6 +82,7 @@ class ServoLoop:
         self.need_since_ns = 0
         self.executed: list[ExecutedAction] = []
         self.tick_ns: list[int] = []
+        self.tick_q_command: list[np.ndarray] = []  # the ServoJ sent at each tick (one per tick_ns entry)
         self.stop_reason: str | None = None
         self.faulted = False
         self.stopped_at_rest = False
@@ -147,8 +148,9 @@ class ServoLoop:
             raise Fault(f"disk: {self.recorder.error}")
         return state
 
-    def _next_action(self, now_ns: int) -> bool:
-        """Start the next action if one is due and available; False if the arm has to wait."""
+    def _next_action(self, now_ns: int, due_ns: int) -> bool:
+        """Start the next action if one is due (since ``due_ns``; 0: since its chunk's request) and
+        available; False if the arm has to wait."""
         with self._lock:
             if self._next is not None and (self._current is None or self.cfg.uad.mode == "rtc"
                                            or self._current.index >= self._current.end):  # fmt: skip
@@ -174,7 +176,8 @@ class ServoLoop:
         urgent = i < chunk.handle.num_urgent
         times = chunk.handle.times
         available = times.urgent_release_ns if urgent else times.tail_release_ns
-        self.executed.append(ExecutedAction(chunk.handle.chunk_id, i, available, "urgent" if urgent else "tail"))
+        self.executed.append(ExecutedAction(chunk.handle.chunk_id, i, available, "urgent" if urgent else "tail",
+                                            due_ns or chunk.request_ns, now_ns, chunk.request_ns))  # fmt: skip
         if self.recorder is not None:
             self.recorder.executed(now_ns, actions[i], "urgent" if urgent else "tail")
         with self._lock:
@@ -232,8 +235,9 @@ class ServoLoop:
                 state = self._check_watchdogs()
                 sent, self._pending = self._pending, None
                 self._send(sent)
+                self.tick_q_command.append(sent)
                 if now_ns >= next_action_ns:
-                    if self._next_action(now_ns):
+                    if self._next_action(now_ns, next_action_ns):
                         # Keep the action clock on its own grid: ticks only approximate T_act, and rounding
                         # up to the next tick every action would slow execution down.
                         next_action_ns = (now_ns if waited else next_action_ns) + self.action_period_ns
@@ -298,8 +302,11 @@ class ServoLoop:
             except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
                 sending = False
                 break
+            now_ns = time.monotonic_ns()
+            self.tick_ns.append(now_ns)
+            self.tick_q_command.append(q)
             if self.after_brake_tick is not None:
-                self.after_brake_tick(time.monotonic_ns(), q)
+                self.after_brake_tick(now_ns, q)
             next_tick += self.period_s
             delay = next_tick - time.monotonic()
             if delay > 0:

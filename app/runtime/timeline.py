@@ -36,6 +36,11 @@ class ExecutedAction:
     index: int  # within its chunk
     available_ns: int
     kind: str  # urgent | tail
+    # As the servo loop lived them (0 where unknown): when its action clock needed this action, the
+    # tick at which it started, and when its chunk was requested.
+    due_ns: int = 0
+    start_ns: int = 0
+    request_ns: int = 0
 
 
 @dataclass
