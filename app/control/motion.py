@@ -60,12 +60,29 @@ class MotionController:
     def start_chunk(self, q_reference: np.ndarray) -> None:
         self.converter.start_chunk(q_reference)
 
-    def push_action(self, action: np.ndarray, following: np.ndarray | None = None) -> JointTarget:
-        """The action due now (and the next one, if already released) becomes the streamer's target."""
+    def push_action(self, action: np.ndarray, following: np.ndarray | None = None,
+                    following_q: np.ndarray | None = None, expect_following: bool = False) -> JointTarget:  # fmt: skip
+        """The action due now becomes the streamer's target, passing towards the next one if it is known:
+        ``following`` (the next action of this chunk) or ``following_q`` (joints already converted, e.g.
+        the next chunk's first action from :meth:`preview_next_chunk`); ``expect_following`` when it is
+        still being computed (see :meth:`ServoStreamer.set_target`)."""
         target = self.converter.convert(action)
-        ahead = self.converter.convert(following, commit=False).q if following is not None else None
-        self.streamer.set_target(target.q, ahead)
+        ahead = self.converter.convert(following, commit=False).q if following is not None else following_q
+        self.streamer.set_target(target.q, ahead, expect_following)
         return target
+
+    def update_following(self, following: np.ndarray | None = None, following_q: np.ndarray | None = None) -> bool:
+        """The next action arrived while the current one executes: re-plan through the current target."""
+        ahead = self.converter.convert(following, commit=False).q if following is not None else following_q
+        return self.streamer.set_following(ahead)
+
+    def preview_next_chunk(self, action: np.ndarray, q_reference: np.ndarray) -> np.ndarray:
+        """The joints of the next chunk's first action under that chunk's own reference (nothing committed)."""
+        p = self.cfg.policy
+        converter = ActionConverter(p.action_representation, p.features.action_layout, p.action_frame,
+                                    self.kinematics)  # fmt: skip
+        converter.start_chunk(q_reference)
+        return converter.convert(action, commit=False).q
 
     def hold(self) -> None:
         self.streamer.hold()

@@ -46,6 +46,8 @@ class ServoStreamer:
         self._inp.max_jerk = np.asarray(max_jerk, dtype=float)
         self.rejected_targets = 0
         self._holding = True
+        self._target: np.ndarray | None = None  # the current segment's target
+        self._segment_steps = 0  # servo periods since the current target was set
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
 
     @property
@@ -87,14 +89,40 @@ class ServoStreamer:
         """No next action: decelerate within the limits and hold where the arm comes to rest."""
         self._hold()
 
-    def set_target(self, target: np.ndarray, following: np.ndarray | None = None) -> bool:
-        """The action due now (and the one after it, if already released). False if refused (held)."""
+    def set_target(self, target: np.ndarray, following: np.ndarray | None = None,
+                   expect_following: bool = False) -> bool:  # fmt: skip
+        """The action due now (and the one after it, if already released). False if refused (held).
+
+        ``expect_following``: the next action is being computed (UAD's tail in flight) and will very likely
+        arrive during this segment; until :meth:`set_following` gives it, the segment passes through the
+        target at the pace of the previous one instead of planning a stop that the arm would only have to
+        undo. Should it not come, the loop holds and the arm brakes from that pace (within the limits)."""
         target = np.asarray(target, dtype=float)
         if target.shape != (DOFS,) or not np.all(np.isfinite(target)):
             self.rejected_targets += 1
             self._hold()
             return False
-        clamped = np.clip(target, self.lower, self.upper)
+        previous = self._target
+        self._target = np.clip(target, self.lower, self.upper)
+        if following is None and expect_following and previous is not None:
+            following = 2 * self._target - previous
+        self._segment_steps = 0
+        self._plan_segment(following, self.action_period_s)
+        return True
+
+    def set_following(self, following: np.ndarray) -> bool:
+        """The action after the current target became known mid-segment (UAD's tail, RTC's next chunk):
+        re-plan to pass through the target towards it, in the time left of the segment, so the action grid
+        is not stretched and the arm does not slow for a stop it will not make. False if there is no
+        segment to re-plan (holding, or the target already reached)."""
+        if self._holding or self._target is None:
+            return False
+        remaining = self.action_period_s - self._segment_steps * self.servo_period_s
+        self._plan_segment(following, max(remaining, self.servo_period_s))
+        return not self._holding
+
+    def _plan_segment(self, following: np.ndarray | None, duration_s: float) -> None:
+        clamped = self._target
         velocity = np.zeros(DOFS)
         if following is not None:
             following = np.clip(np.asarray(following, dtype=float), self.lower, self.upper)
@@ -107,7 +135,7 @@ class ServoStreamer:
         inp.target_position = clamped
         inp.target_velocity = velocity
         inp.target_acceleration = np.zeros(DOFS)
-        inp.minimum_duration = self.action_period_s
+        inp.minimum_duration = duration_s
         self._holding = False
         # An infeasible pass-through velocity makes Ruckig back up for a run-up or swing past the
         # target; scale it down until the plan heads straight for the target.
@@ -118,9 +146,8 @@ class ServoStreamer:
             plan = self._plan()
             if plan is not None and self._extrema_within(plan, self.lower, self.upper):
                 if scale == 0.0 or self._extrema_within(plan, low, high):
-                    return True
+                    return
         self._hold()
-        return True
 
     def _plan(self) -> Trajectory | None:
         """The trajectory the current input would give, computed without touching the streaming state
@@ -143,6 +170,7 @@ class ServoStreamer:
             raise SafetyViolation("planned trajectory would leave the joint limits even when braking")
         q = np.array(self._out.new_position)
         self._out.pass_to_input(self._inp)
+        self._segment_steps += 1
         if result == Result.Finished and not self._holding:
             self._hold()  # reached the target; without a new one, come to rest rather than turn back
         return q

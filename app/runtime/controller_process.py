@@ -114,6 +114,13 @@ class SharedChunk:
         self.times = _SharedChunkTimes()
         self._seen_seq = -1
         self._cached: tuple[np.ndarray | None, str | None] = (None, None)
+        self._done = False
+
+    @property
+    def done(self) -> bool:
+        """The whole chunk is released (or failed)."""
+        self.snapshot()
+        return self._done
 
     def snapshot(self) -> tuple[np.ndarray | None, str | None]:
         if int(self._slot["seq"]) == self._seen_seq:
@@ -127,6 +134,7 @@ class SharedChunk:
         self.times.tail_release_ns = int(record["tail_release_ns"])
         released = int(record["released"])
         error = x.text(record["error"]) or None
+        self._done = released == len(record["actions"]) or error is not None
         self._cached = (np.array(record["actions"][:released]) if released else None), error
         self._seen_seq = int(record["seq"])
         return self._cached

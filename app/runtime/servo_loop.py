@@ -90,6 +90,7 @@ class ServoLoop:
         self.longest_overrun_run = 0
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
+        self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
         self.finished = threading.Event()
@@ -169,8 +170,10 @@ class ServoLoop:
         if actions is None or len(actions) <= chunk.index:
             return False
         i = chunk.index
-        following = actions[i + 1] if i + 1 < min(len(actions), chunk.end) else None
-        self.motion.push_action(actions[i], following)
+        self._following_key, following, following_q = self._following_for(chunk, i, actions)
+        # The next action of this chunk is the tail still being denoised: keep the pace until it lands.
+        in_flight = self._following_key is None and i + 1 < chunk.end and not chunk.handle.done
+        self.motion.push_action(actions[i], following, following_q, expect_following=in_flight)
         if self.gripper is not None and self.layout.gripper:
             self.gripper.set_target(float(actions[i][self.layout.gripper[0]]))
         urgent = i < chunk.handle.num_urgent
@@ -183,6 +186,40 @@ class ServoLoop:
         with self._lock:
             chunk.index += 1
         return True
+
+    def _following_for(self, chunk: ActiveChunk, i: int, actions, known: tuple | None = None):
+        """What action ``i`` of ``chunk`` passes towards, if it is known yet: (key, next action of this
+        chunk, or the next chunk's first action as joints). RTC's next chunk takes over as soon as it is
+        offered; otherwise it follows this chunk's last action. Nothing is converted when the key is
+        ``known`` already."""
+        with self._lock:
+            upcoming = self._next
+        if upcoming is not None and (self.cfg.uad.mode == "rtc" or i + 1 >= chunk.end):
+            next_actions, error = upcoming.handle.snapshot()
+            if error or next_actions is None or len(next_actions) <= upcoming.index:
+                return None, None, None
+            key = ("next chunk", upcoming.handle.chunk_id)
+            if key == known:
+                return key, None, None
+            return key, None, self.motion.preview_next_chunk(next_actions[upcoming.index], upcoming.q_reference)
+        if i + 1 < chunk.end and actions is not None and i + 1 < len(actions):
+            return ("this chunk", chunk.handle.chunk_id, i + 1), actions[i + 1], None
+        return None, None, None
+
+    def _hand_over(self) -> None:
+        """The action after the one executing became known since it started (UAD's tail arriving during
+        the last urgent action, RTC's next chunk): re-plan the current segment to pass towards it."""
+        with self._lock:
+            chunk = self._current
+        if chunk is None or chunk.index == 0:
+            return
+        actions, error = chunk.handle.snapshot()
+        if error:
+            return  # the next _next_action raises it
+        key, following, following_q = self._following_for(chunk, chunk.index - 1, actions, self._following_key)
+        if key is not None and key != self._following_key:
+            self.motion.update_following(following, following_q)
+            self._following_key = key
 
     def _announce_need(self, due_ns: int) -> None:
         """After a chunk's last action starts, say when the next chunk is due, so that its observation is
@@ -246,6 +283,8 @@ class ServoLoop:
                     else:
                         waited = True
                         self.motion.hold()
+                else:
+                    self._hand_over()
                 self._pending = self.motion.tick()
                 if self.after_tick is not None:
                     self.after_tick(now_ns, state, sent)

@@ -117,3 +117,38 @@ def test_a_target_equal_to_the_start_pose_holds_there():
     for _ in range(3 * STEPS_PER_ACTION):
         q = s.step()
     assert np.all(q > q0) and np.all(np.abs(q - q0) < 0.05)
+
+
+def cruise(s, q, speed, actions):
+    """Stream ``actions`` targets at ``speed`` rad/s on every joint, each with its following one known."""
+    out = []
+    for _ in range(actions):
+        s.set_target(q + speed * T_ACT, q + 2 * speed * T_ACT)
+        q = q + speed * T_ACT
+        out += [s.step() for _ in range(STEPS_PER_ACTION)]
+    return q, out
+
+
+def test_a_following_action_known_mid_segment_passes_through_without_stretching_the_grid():
+    speed = 0.2
+    late, early = make(), make()
+    q_late, _ = cruise(late, np.zeros(6), speed, 4)
+    q_early, _ = cruise(early, np.zeros(6), speed, 4)
+    target, after = q_late + speed * T_ACT, q_late + 2 * speed * T_ACT
+    late.set_target(target)  # the tail is not there yet: planned towards a stop at the target
+    early.set_target(target, after)  # the reference: the following action known from the start
+    steps = [late.step() for _ in range(2)]
+    assert late.set_following(after)  # the tail arrives during the segment
+    steps += [late.step() for _ in range(STEPS_PER_ACTION - 2)]
+    reference = [early.step() for _ in range(STEPS_PER_ACTION)]
+    speed_late = np.abs(steps[-1] - steps[-2]) / DT
+    speed_early = np.abs(reference[-1] - reference[-2]) / DT
+    assert np.all(speed_late > 0.9 * speed_early), (speed_late, speed_early)
+    # the segment still ends on the action grid: at the target when the next action is due
+    assert np.allclose(late.position, early.position, atol=speed * DT)
+    check_limits(np.array(steps))
+
+
+def test_set_following_without_a_segment_is_refused():
+    s = make()
+    assert not s.set_following(np.full(6, 0.1))  # holding: nothing to pass through

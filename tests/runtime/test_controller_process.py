@@ -155,3 +155,52 @@ def test_exchange_sequence_lock_gives_whole_records():
         assert x.read_locked(ex["state"], tries=10) is None
     finally:
         ex.close()
+
+
+def pace_into_the_tail(tmp_path, mode, monkeypatch):
+    """Median over chunks of the commanded joint speed at the start of action U = 4 over the speed at
+    the start of action U-1 = 3, within one chunk (so the chunks' different starts cancel out)."""
+    from app.runtime.controller_process import ControllerProcess
+
+    sessions = []
+    original = ControllerProcess.start_servo
+
+    def start_servo(self, *args, **kwargs):
+        sessions.append(original(self, *args, **kwargs))
+        return sessions[-1]
+
+    monkeypatch.setattr(ControllerProcess, "start_servo", start_servo)
+    from app.runtime.episode import EpisodeRunner, connect_hardware
+    from app.runtime.session import SimWorld, build_engine
+
+    cfg = sim_cfg(**{"uad.mode": mode, "uad.num_urgent": 4})
+    with SimWorld(cfg) as world:
+        run_cfg = world.config()
+        engine, params = build_engine(run_cfg, None, (0.130, 0.020))  # the tail lands during action U-1
+        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
+        try:
+            result = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params).run(6.0)
+        finally:
+            engine.close()
+            hw.close()
+    assert result.stop_reason == "time limit"
+    session = sessions[-1]
+    t, q = np.asarray(session.tick_ns), np.asarray(session.tick_q_command)
+    speed = np.linalg.norm(np.diff(q, axis=0), axis=1) / (np.diff(t) / 1e9)
+    starts = {(e.chunk_id, e.index): int(np.searchsorted(t, e.start_ns)) for e in session.executed}
+    ratios = []
+    for (chunk, index), k3 in starts.items():
+        k4 = starts.get((chunk, index + 1))
+        if index == 3 and k4 is not None and k4 < len(speed):
+            ratios.append(speed[k4] / speed[k3])
+    assert len(ratios) >= 5
+    return float(np.median(ratios))
+
+
+def test_uad_keeps_its_pace_into_the_tail_like_vanilla(tmp_path, monkeypatch):
+    vanilla = pace_into_the_tail(tmp_path / "vanilla", "vanilla", monkeypatch)
+    uad = pace_into_the_tail(tmp_path / "uad", "uad", monkeypatch)
+    # Without the hand-over the last urgent action was planned towards a stop and the tail arrived
+    # during it: measured 0.73 against vanilla's 0.90 (two runs); with it 0.80-0.83 against 0.87-0.89.
+    # The issue's 2% is not reached yet (see the issue note); this guards the part that is fixed.
+    assert uad >= 0.86 * vanilla, (vanilla, uad)
