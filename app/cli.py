@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
-from app.errors import MotionStopped, UserError
+from app.errors import MotionStopped, StopSignal, UserError
 from drivers.dobot.protocol import DobotError
 
 
@@ -398,8 +398,19 @@ COMMANDS = {
 }
 
 
+# Commands that move the arm: SIGTERM and SIGHUP end them with a controlled stop and keep the record.
+MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in MOVING_COMMANDS:
+        import signal
+
+        from app.errors import raise_stop_signal
+
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, raise_stop_signal)
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, UserError) as exc:
@@ -414,6 +425,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except StopSignal as exc:
+        print(f"stopped: {exc.name} received; the arm was brought to a controlled stop", file=sys.stderr)
+        return 128 + exc.signum
 
 
 if __name__ == "__main__":

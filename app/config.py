@@ -77,6 +77,9 @@ class RobotConfig:
     motion_port: int = field(default=30003, metadata=_check(0, 65535))
     connect_timeout_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
     reply_timeout_s: float = field(default=1.0, metadata=_check(0.0, 60.0, lo_open=True))
+    # ServoJ is answered at once with its queue id: a reply later than this (a few servo periods) is a
+    # fault, so a slow controller cannot hold the servo loop and its watchdogs for reply_timeout_s.
+    servoj_reply_timeout_s: float = field(default=0.032, metadata=_check(0.001, 1.0))
     joint_limits_rad: tuple[tuple[float, float], ...] = (
         (-6.28, 6.28),
         (-3.14, 3.14),
@@ -240,6 +243,9 @@ class SafetyConfig:
     inference_stall_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
     camera_stale_s: float = field(default=0.5, metadata=_check(0.0, 10.0, lo_open=True))
     max_queue_lag: int = field(default=8, metadata=_check(1, 64))
+    # Measured joints further than this from the last ServoJ sent (any joint) is a fault. At full speed
+    # the arm trails the command by about (two servo periods + its own lag) x speed: ~0.04 rad at 1.57 rad/s.
+    max_tracking_error_rad: float = field(default=0.1, metadata=_check(0.0, 1.0, lo_open=True))
 
 
 @dataclass(frozen=True)

@@ -11,3 +11,20 @@ class MotionStopped(RuntimeError):
 
 class PolicyLoadError(UserError, RuntimeError):
     """A checkpoint or tokenizer that cannot be used, with a one-line reason."""
+
+
+class StopSignal(BaseException):
+    """SIGTERM or SIGHUP while a command moves the arm: end with a controlled stop, keep the record, ask
+    nothing. A BaseException, like KeyboardInterrupt, so that no ``except Exception`` swallows it."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = signum
+        self.name = signal.Signals(signum).name
+        super().__init__(f"{self.name} received")
+
+
+def raise_stop_signal(signum, _frame) -> None:
+    """Signal handler for the commands that move the arm (installed by the CLI)."""
+    raise StopSignal(signum)

@@ -11,6 +11,7 @@ robot:
   motion_port: 30003           # V3 firmware only: motion commands
   connect_timeout_s: 2.0       # TCP connect timeout
   reply_timeout_s: 1.0         # longest wait for a dashboard reply
+  servoj_reply_timeout_s: 0.032  # longest wait for a ServoJ's queue-id reply (4 servo periods): later is a fault
   joint_limits_rad:            # [lower, upper] per joint; may be narrower than the URDF, never wider
     - [-6.28, 6.28]
     - [-3.14, 3.14]
@@ -94,6 +95,7 @@ safety:
   inference_stall_s: 2.0       # a chunk not done in this long: controlled stop
   camera_stale_s: 0.5          # a camera without a new frame for this long: controlled stop
   max_queue_lag: 8             # ServoJ queue ids ahead of CurrentCommandId before stopping
+  max_tracking_error_rad: 0.1  # measured joints this far from the last ServoJ sent: controlled stop
 
 controller:                    # the servo loop's own process (owns the arm's connections while it moves)
   realtime_priority: 80        # SCHED_FIFO priority to ask for (1-99; 0: none); refused -> runs without, says so

@@ -5,6 +5,7 @@ extends: base.yaml
 robot:
   id: nova2-sim
   address: 127.0.0.1           # the mock; tests pick free ports themselves
+  servoj_reply_timeout_s: 0.2  # a loaded 2-core machine delays the mock's replies; real.yaml keeps base's
 
 cameras:
   - {name: front, source: synthetic, width: 224, height: 224, fps: 30}

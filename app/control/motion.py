@@ -68,7 +68,9 @@ class MotionController:
         still being computed (see :meth:`ServoStreamer.set_target`)."""
         target = self.converter.convert(action)
         ahead = self.converter.convert(following, commit=False).q if following is not None else following_q
-        self.streamer.set_target(target.q, ahead, expect_following)
+        if not self.streamer.set_target(target.q, ahead, expect_following):
+            raise SafetyViolation(f"action target {np.round(target.q, 4).tolist()} cannot be reached within the "
+                                  "joint limits from the arm's motion: dropped, holding")  # fmt: skip
         return target
 
     def update_following(self, following: np.ndarray | None = None, following_q: np.ndarray | None = None) -> bool:
@@ -119,12 +121,14 @@ def move_to_joints(
     sleep: Callable[[float], None] = time.sleep,
     tolerance_rad: float = 1e-4,
     should_stop: Callable[[], str | None] | None = None,
+    stop_now: Callable[[], bool] | None = None,
 ) -> np.ndarray:
     """Move slowly from ``q_start`` (measured) to ``q_goal``, sending one checked command per servo period.
 
     The goal must lie inside the joint limits less the safety margin; it is refused, never clamped.
     ``should_stop`` is asked every period (the controller process's watchdogs and stop request): a
-    reason brakes the move within the limits and raises :class:`MoveInterrupted` with it.
+    reason brakes the move within the limits and raises :class:`MoveInterrupted` with it; ``stop_now``
+    true cuts the braking short (a second stop request: the caller sends Stop() at once).
     """
     kinematics = kinematics or Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
     limits = SafetyLimits.from_config(cfg)
@@ -149,11 +153,11 @@ def move_to_joints(
         if streamer.at_rest and np.max(np.abs(q - goal)) <= tolerance_rad:
             return q
         if clock() - start > timeout_s:
-            _brake(streamer, safety, previous, send)
+            _brake(streamer, safety, previous, send, period, clock, sleep, stop_now)
             raise SafetyViolation(f"move_to_joints: goal not reached within {timeout_s} s; stopped")
         reason = should_stop() if should_stop is not None else None
         if reason:
-            _brake(streamer, safety, previous, send)
+            _brake(streamer, safety, previous, send, period, clock, sleep, stop_now)
             raise MoveInterrupted(f"move stopped: {reason}")
         next_tick += period
         delay = next_tick - clock()
@@ -161,13 +165,19 @@ def move_to_joints(
             sleep(delay)
 
 
-def _brake(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray, send, max_cycles: int = 2000) -> None:
-    """Decelerate to rest within the limits, still sending checked commands."""
+def _brake(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray, send, period: float, clock, sleep,
+           stop_now=None, max_cycles: int = 2000) -> None:  # fmt: skip
+    """Decelerate to rest within the limits, still sending checked commands one servo period apart."""
     streamer.hold()
+    next_tick = clock()
     for _ in range(max_cycles):
-        if streamer.at_rest:
+        if streamer.at_rest or (stop_now is not None and stop_now()):
             return
         q = streamer.step()
         safety.check(q, previous)
         send(q)
         previous = q
+        next_tick += period
+        delay = next_tick - clock()
+        if delay > 0:
+            sleep(delay)

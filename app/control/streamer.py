@@ -107,7 +107,9 @@ class ServoStreamer:
         if following is None and expect_following and previous is not None:
             following = 2 * self._target - previous
         self._segment_steps = 0
-        self._plan_segment(following, self.action_period_s)
+        if not self._plan_segment(following, self.action_period_s):
+            self.rejected_targets += 1
+            return False
         return True
 
     def set_following(self, following: np.ndarray) -> bool:
@@ -118,10 +120,10 @@ class ServoStreamer:
         if self._holding or self._target is None:
             return False
         remaining = self.action_period_s - self._segment_steps * self.servo_period_s
-        self._plan_segment(following, max(remaining, self.servo_period_s))
-        return not self._holding
+        return self._plan_segment(following, max(remaining, self.servo_period_s))
 
-    def _plan_segment(self, following: np.ndarray | None, duration_s: float) -> None:
+    def _plan_segment(self, following: np.ndarray | None, duration_s: float) -> bool:
+        """Plan towards the current target; False (and holding) when no plan stays within the limits."""
         clamped = self._target
         velocity = np.zeros(DOFS)
         if following is not None:
@@ -146,8 +148,9 @@ class ServoStreamer:
             plan = self._plan()
             if plan is not None and self._extrema_within(plan, self.lower, self.upper):
                 if scale == 0.0 or self._extrema_within(plan, low, high):
-                    return
+                    return True
         self._hold()
+        return False
 
     def _plan(self) -> Trajectory | None:
         """The trajectory the current input would give, computed without touching the streaming state

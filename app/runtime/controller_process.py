@@ -37,9 +37,9 @@ from app.config import Config
 from app.control.kinematics import IKError, Nova2Kinematics
 from app.control.motion import SETUP_SPEED_FRACTION, MotionController, MoveInterrupted, move_to_joints
 from app.control.safety import SafetyViolation
-from app.errors import MotionStopped
+from app.errors import MotionStopped, StopSignal
 from app.runtime import exchange as x
-from app.runtime.servo_loop import Fault, ServoLoop
+from app.runtime.servo_loop import Fault, ServoLoop, controller_fault
 from app.runtime.timeline import ExecutedAction
 from drivers.dobot.arm import ArmState, NovaArm, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
@@ -53,6 +53,10 @@ STOP_DELIVERY_S = 1.0  # after the controller died: keep trying to reach the das
 _EXCEPTIONS = {cls.__name__: cls for cls in (ConnectionError, ConnectionLostError, StaleFeedbackError, MoveInterrupted,
                                              SafetyViolation, MotionStopped, IKError, DobotError, ValueError,
                                              ReplyTimeoutError)}  # fmt: skip
+
+
+def _interrupt_name(exc: BaseException) -> str:
+    return exc.name if isinstance(exc, StopSignal) else "Ctrl-C"
 
 
 class ControllerDied(ConnectionError):
@@ -184,6 +188,7 @@ class Controller:
         self.closing = False
         self._pending_session: tuple[int, int] | None = None
         self._stop_base = 0
+        self._stop_now_base = 0
         self._offer_base = 0
         self.signalled: str | None = None  # SIGTERM or SIGHUP sent to this process alone
 
@@ -213,6 +218,7 @@ class Controller:
             fields.update(q=state.q_rad, qd=state.qd_rad_s, q_target=state.q_target_rad,
                           tool_position=state.tool_position_m, tool_rpy=state.tool_rpy_rad, mode=state.mode,
                           error=state.error, collision=state.collision, estop=state.estop, enabled=state.enabled,
+                          protective_stop=state.protective_stop,
                           command_id=state.current_command_id, timestamp_ms=state.timestamp_ms,
                           received_ns=state.received_ns)  # fmt: skip
         x.write_locked(self.ex["state"], fields)
@@ -289,30 +295,39 @@ class Controller:
 
     def rpc_move_to_joints(self, goal, speed_fraction: float, timeout_s: float, stop_base: int) -> list:
         """A slow set-up move with the watchdogs and the stop request checked every period."""
-        self._stop_base = stop_base
+        self._stop_base, self._stop_now_base = stop_base, int(self.ex["stop_now_seq"])
         r = self.cfg.robot
+        last_sent = [None]
 
         def send(q):
             self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
+            last_sent[0] = q
 
         def should_stop() -> str | None:
             self.heartbeat()
             if not self.parent_alive():
                 return "the main process died"
+            if self.signalled:
+                return f"{self.signalled} to the controller process"
             try:
                 state = self.arm.state()
             except (ConnectionError, StaleFeedbackError) as exc:
                 return str(exc)
             self.publish_state(state)
-            if state.estop or state.collision or state.error:
-                return f"controller reports {state.mode_name}{' with E-stop' if state.estop else ''}"
+            reason = controller_fault(state, last_sent[0], self.cfg.safety.max_tracking_error_rad)
+            if reason:
+                return reason
             request = self.stop_requested()
             return request[0] if request else None
+
+        def stop_now() -> bool:
+            self.heartbeat()
+            return int(self.ex["stop_now_seq"]) != self._stop_now_base
 
         self.ex["moving"] = 1
         try:
             q = move_to_joints(self.cfg, self.arm.state().q_rad, np.asarray(goal, dtype=float), send, self.kinematics,
-                               speed_fraction, timeout_s, should_stop=should_stop)  # fmt: skip
+                               speed_fraction, timeout_s, should_stop=should_stop, stop_now=stop_now)  # fmt: skip
         except MoveInterrupted:
             self._stop_quietly()
             raise
@@ -322,7 +337,7 @@ class Controller:
 
     def _stop_quietly(self) -> None:
         try:
-            self.arm.stop()
+            self.arm.stop_reconnecting()
         except (ConnectionError, ReplyTimeoutError, DobotError, OSError):
             pass
 
@@ -334,6 +349,7 @@ class Controller:
         ex["executed_count"] = ex["tick_count"] = 0
         ex["need_chunk"], ex["current_chunk_id"], ex["current_left"] = 0, -1, 0
         self._offer_base = int(ex["offer_seq"])  # offers from here on belong to this session
+        self._stop_now_base = int(ex["stop_now_seq"])
         self._pending_session = (session, stop_base)
 
     # ------------------------------------------------------------------ a servo session
@@ -369,6 +385,8 @@ class Controller:
             request = self.stop_requested()
             if request is not None:
                 loop.request_stop(*request)
+            if int(ex["stop_now_seq"]) != self._stop_now_base:
+                loop.stop_now()
             if self.signalled:
                 loop.request_stop(f"{self.signalled} to the controller process", True)
             if not self.parent_alive():
@@ -378,6 +396,8 @@ class Controller:
 
         def after_brake_tick(now_ns: int, q: np.ndarray) -> None:
             ex["heartbeat_ns"] = now_ns
+            if int(ex["stop_now_seq"]) != self._stop_now_base:
+                loop.stop_now()
             self.publish_state()
             count = int(ex["tick_count"])
             tick = ex["ticks"][count % x.TICK_RING]
@@ -507,17 +527,32 @@ class ControllerProcess:
     # ------------------------------------------------------------------ commands
     def call(self, name: str, *args, timeout_s: float | None = None):
         """Run ``rpc_<name>`` in the controller process; its exception is raised here."""
+        interrupted: BaseException | None = None
         with self._rpc_lock:
             if self.dead_reason is not None:
                 raise ControllerDied(self.dead_reason)
             self._conn.send((name, args))
             deadline = None if timeout_s is None else time.monotonic() + timeout_s
-            while not self._conn.poll(0.05):
+            while True:
+                try:
+                    if self._conn.poll(0.05):
+                        break
+                except (KeyboardInterrupt, StopSignal) as exc:
+                    # Ctrl-C, SIGTERM or SIGHUP while the controller works on this (a set-up move): brake
+                    # and wait for its answer, so the pipe stays in step; a second Ctrl-C: Stop() at once.
+                    if interrupted is None:
+                        interrupted = exc
+                        self.request_stop(f"operator stop ({_interrupt_name(exc)})")
+                    elif isinstance(exc, KeyboardInterrupt):
+                        self.stop_now()
+                    continue
                 if self.dead_reason is not None or not self._proc.is_alive():
                     raise ControllerDied(self.dead_reason or "the controller process exited")
                 if deadline is not None and time.monotonic() > deadline:
                     raise TimeoutError(f"controller process: no answer to {name} within {timeout_s} s")
             reply = self._conn.recv()
+        if interrupted is not None:
+            raise interrupted
         if reply[0] == "ok":
             return reply[1]
         _, kind, message = reply
@@ -542,7 +577,8 @@ class ControllerProcess:
             q_rad=record["q"].copy(), qd_rad_s=record["qd"].copy(), q_target_rad=record["q_target"].copy(),
             tool_position_m=record["tool_position"].copy(), tool_rpy_rad=record["tool_rpy"].copy(),
             mode=int(record["mode"]), error=bool(record["error"]), collision=bool(record["collision"]),
-            estop=bool(record["estop"]), enabled=bool(record["enabled"]), current_command_id=int(record["command_id"]),
+            estop=bool(record["estop"]), enabled=bool(record["enabled"]),
+            protective_stop=bool(record["protective_stop"]), current_command_id=int(record["command_id"]),
             timestamp_ms=int(record["timestamp_ms"]), received_ns=int(record["received_ns"]),
         )  # fmt: skip
 
@@ -559,6 +595,12 @@ class ControllerProcess:
                 return
             self.ex["stop_reason"], self.ex["stop_fault"] = x.encode(reason), fault
             self.ex["stop_seq"] += 1
+
+    def stop_now(self) -> None:
+        """A second stop request while braking: cut the braking short and send Stop() at once."""
+        with self._stop_lock, self.publish_lock:
+            if self.exchange_open:
+                self.ex["stop_now_seq"] += 1
 
     def start_drag(self) -> None:
         self.call("start_drag")
@@ -668,6 +710,9 @@ class ServoSession:
         if not self._stop_sent:  # the first reason is the one the episode ends with
             self._stop_sent = True
             self.controller.request_stop(reason, fault)
+
+    def stop_now(self) -> None:
+        self.controller.stop_now()
 
     def join(self, timeout: float | None = None) -> None:
         self.finished.wait(timeout)

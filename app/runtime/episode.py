@@ -26,6 +26,7 @@ import pinocchio as pin
 from app.config import Config, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
+from app.errors import StopSignal
 from app.logging.recorder import EpisodeRecorder
 from app.policy.engine import InferenceError
 from app.runtime.controller_process import ControllerProcess, connect_and_enable
@@ -207,6 +208,7 @@ class EpisodeRunner:
                 return 0.0
             return compute_figures(list(loop.executed), chunks, chunks[0].request_ns, loop.action_period_ns).aal_ms
 
+        ended_by: StopSignal | None = None
         warmup = _FIRST_EPISODE_OF_PROCESS[0]
         _FIRST_EPISODE_OF_PROCESS[0] = False
         try:
@@ -280,11 +282,14 @@ class EpisodeRunner:
                 time.sleep(0.002)
         except KeyboardInterrupt:
             loop.request_stop("operator stop (Ctrl-C)")
+        except StopSignal as exc:  # SIGTERM / SIGHUP: the same controlled stop, then the run ends
+            loop.request_stop(f"{exc.name} received: the run was told to end")
+            ended_by = exc
         except Exception as exc:  # a bug in the conductor: the arm still stops and the record says why
             loop.request_stop(f"internal error {type(exc).__name__}: {exc}", fault=True)
         finally:
             loop.request_stop("episode ended")
-            loop.join()
+            ended_by = _join_braking(loop) or ended_by
         figures = compute_figures(loop.executed, timings, timings[0].request_ns if timings else start_ns,
                                   loop.action_period_ns)  # fmt: skip
         if recorder is not None:
@@ -307,6 +312,9 @@ class EpisodeRunner:
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
         )  # fmt: skip
         (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
+        if ended_by is not None:
+            ended_by.result = result  # the run records it, then ends without asking anything
+            raise ended_by
         return result
 
     @staticmethod
@@ -344,6 +352,20 @@ class EpisodeRunner:
         recorder.actions(t.tail_release_ns, "tail", actions[u:], u)
         if handle.ghost is not None:
             recorder.actions(t.tail_release_ns, "ghost", handle.ghost, 0)
+
+
+def _join_braking(loop) -> StopSignal | None:
+    """Wait for the servo loop's controlled stop; a second Ctrl-C meanwhile cuts the braking short
+    (Stop() at once), SIGTERM / SIGHUP let it finish. Returns the stop signal that came, if any."""
+    signalled = None
+    while True:
+        try:
+            loop.join()
+            return signalled
+        except KeyboardInterrupt:
+            loop.stop_now()
+        except StopSignal as exc:
+            signalled = exc
 
 
 def _sleep_until_ns(t_ns: int) -> None:

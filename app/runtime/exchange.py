@@ -37,7 +37,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
     state = np.dtype([
         ("seq", "<u8"), ("q", "<f8", (6,)), ("qd", "<f8", (6,)), ("q_target", "<f8", (6,)),
         ("tool_position", "<f8", (3,)), ("tool_rpy", "<f8", (3,)), ("mode", "<i4"), ("error", "u1"),
-        ("collision", "u1"), ("estop", "u1"),
+        ("collision", "u1"), ("estop", "u1"), ("protective_stop", "u1"),
         ("enabled", "u1"), ("command_id", "<i8"), ("timestamp_ms", "<i8"), ("received_ns", "<i8"),
         ("problem", TEXT),  # why there is no fresh state: "lost: ..." or "stale: ...", else empty
     ])  # fmt: skip
@@ -49,6 +49,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("heartbeat_ns", "<i8"),
         ("state", state),
         ("stop_seq", "<u8"), ("stop_fault", "u1"), ("stop_reason", TEXT),
+        ("stop_now_seq", "<u8"),  # a second stop request: skip the braking, Stop() at once
         ("offer_seq", "<u8"), ("offer_slot", "<i4"),
         ("chunks", chunk, (CHUNK_SLOTS,)),
         ("session", "<u8"),  # which servo session the fields below describe

@@ -30,11 +30,12 @@ from app.control.safety import SafetyViolation
 from app.runtime.timeline import ExecutedAction
 from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, ReplyTimeoutError
-from drivers.dobot.protocol import DobotError, EmergencyStopError, RobotAlarmError
+from drivers.dobot.protocol import MODE_ENABLE, MODE_RUNNING, DobotError, EmergencyStopError, RobotAlarmError
 
 BRAKE_TIMEOUT_S = 3.0
 JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
 OVERRUN_PERIODS = 1.5
+REST_SPEED_RAD_S = 1e-3
 
 
 def joint_logger(recorder):
@@ -47,6 +48,29 @@ def joint_logger(recorder):
             recorder.joints(now_ns, state.q_rad, q)
 
     return log
+
+
+def controller_fault(state, last_command, max_tracking_error_rad: float) -> str | None:
+    """Why nothing may be streamed to the arm in this state, or None: E-stop, collision, error,
+    protective stop, a mode other than enabled or running (drag mode included), or the measured joints
+    too far from the last command sent (``last_command`` None: nothing sent yet)."""
+    if state.estop:
+        return "emergency stop active on the controller"
+    if state.collision:
+        return "collision detected by the controller"
+    if state.error:
+        return f"robot error (mode {state.mode_name})"
+    if state.protective_stop:
+        return "protective stop on the controller"
+    if not state.enabled or state.mode not in (MODE_ENABLE, MODE_RUNNING):
+        return f"robot mode {state.mode_name}{'' if state.enabled else ', not enabled'}: nothing may be streamed"
+    if last_command is not None:
+        error = np.abs(np.asarray(state.q_rad) - last_command)
+        if error.max() > max_tracking_error_rad:
+            j = int(error.argmax())
+            return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
+                    f"(limit {max_tracking_error_rad} rad)")  # fmt: skip
+    return None
 
 
 class Fault(RuntimeError):
@@ -90,6 +114,8 @@ class ServoLoop:
         self.longest_overrun_run = 0
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
+        self._last_sent: np.ndarray | None = None
+        self._cut_braking = threading.Event()
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
@@ -107,6 +133,10 @@ class ServoLoop:
         with self._lock:
             if self._stop_request is None:
                 self._stop_request = (reason, fault)
+
+    def stop_now(self) -> None:
+        """A second stop request while braking: cut the braking short and send Stop() at once."""
+        self._cut_braking.set()
 
     def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
         """The next chunk; ``skip`` leading actions are stale (RTC: executed while it was computed)."""
@@ -137,12 +167,9 @@ class ServoLoop:
     # ---------------------------------------------------------------- the loop
     def _check_watchdogs(self):
         state = self.arm.state()  # raises on stale or lost feedback
-        if state.estop:
-            raise Fault("emergency stop active on the controller")
-        if state.collision:
-            raise Fault("collision detected by the controller")
-        if state.error:
-            raise Fault(f"robot error (mode {state.mode_name})")
+        reason = controller_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
+        if reason:
+            raise Fault(reason)
         if self.gripper is not None and self.gripper.error:
             raise Fault(self.gripper.error)
         if self.recorder is not None and self.recorder.error:
@@ -272,6 +299,7 @@ class ServoLoop:
                 state = self._check_watchdogs()
                 sent, self._pending = self._pending, None
                 self._send(sent)
+                self._last_sent = sent
                 self.tick_q_command.append(sent)
                 if now_ns >= next_action_ns:
                     if self._next_action(now_ns, next_action_ns):
@@ -328,19 +356,33 @@ class ServoLoop:
         return ""
 
     def _controlled_stop(self) -> None:
-        """Decelerate within the limits while streaming, then Stop(); best effort when links are down."""
+        """Decelerate within the limits while streaming, then Stop(): Stop() is attempted whatever happens
+        while braking (reconnecting once if the link is gone), and the arm is judged at rest by its
+        measured joint speed, not by the command generator."""
+        try:
+            self._brake()
+        except Exception as exc:  # an unexpected reply or a bug while braking: still Stop()
+            self.stop_reason = f"{self.stop_reason}; braking ended early: {type(exc).__name__}: {exc}"
+        try:
+            self.arm.stop_reconnecting()
+        except Exception as exc:
+            self.stop_reason = f"{self.stop_reason}; Stop() not delivered: {exc}"
+        self.stopped_at_rest = self._measured_at_rest()
+
+    def _brake(self) -> None:
         self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
         deadline = time.monotonic() + BRAKE_TIMEOUT_S
-        sending = self.arm.dashboard.connected
         next_tick = time.monotonic()
-        while sending and time.monotonic() < deadline and (self._pending is not None
-                                                           or not self.motion.streamer.at_rest):  # fmt: skip
+        while self.arm.dashboard.connected and time.monotonic() < deadline and (
+                self._pending is not None or not self.motion.streamer.at_rest):  # fmt: skip
+            if self._cut_braking.is_set():
+                self.stop_reason = f"{self.stop_reason}; braking cut short by a second stop request"
+                return
             try:
                 q, self._pending = (self._pending if self._pending is not None else self.motion.tick()), None
                 self._send(q)
             except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
-                sending = False
-                break
+                return
             now_ns = time.monotonic_ns()
             self.tick_ns.append(now_ns)
             self.tick_q_command.append(q)
@@ -350,8 +392,16 @@ class ServoLoop:
             delay = next_tick - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        self.stopped_at_rest = self.motion.streamer.at_rest
-        try:
-            self.arm.stop()
-        except (ConnectionError, ReplyTimeoutError, DobotError, OSError) as exc:
-            self.stop_reason = f"{self.stop_reason}; Stop() not delivered: {exc}"
+
+    def _measured_at_rest(self, within_s: float = 0.5) -> bool:
+        """The measured joints come to rest (every joint below 1 mrad/s) within ``within_s`` of Stop()."""
+        deadline = time.monotonic() + within_s
+        while True:
+            try:
+                if np.abs(self.arm.state().qd_rad_s).max() < REST_SPEED_RAD_S:
+                    return True
+            except (StaleFeedbackError, ConnectionError):
+                return False
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(self.period_s)

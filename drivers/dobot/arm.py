@@ -7,6 +7,7 @@ error, collision and E-stop flags, queue lag); commands go through the dashboard
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ class ArmState:
     collision: bool
     estop: bool
     enabled: bool
+    protective_stop: bool
     current_command_id: int
     timestamp_ms: int
     received_ns: int
@@ -60,6 +62,7 @@ def state_from_packet(record, received_ns: int) -> ArmState:
         collision=bool(record["CollisionState"]) or int(record["RobotMode"]) == p.MODE_COLLISION,
         estop=not (safety >> p.SAFETY_ESTOP_BIT) & 1,  # active-low
         enabled=bool(record["EnableStatus"]),
+        protective_stop=not (safety >> p.SAFETY_PROTECTIVE_STOP_BIT) & 1,
         current_command_id=int(record["CurrentCommandId"]),
         timestamp_ms=int(record["TimeStamp"]),
         received_ns=received_ns,
@@ -151,7 +154,8 @@ class NovaArm:
         lag = self.queue_lag()
         if fresh and lag > self.max_queue_lag:
             raise QueueLagError(f"motion queue {lag} commands behind (limit {self.max_queue_lag})")
-        reply = self.motion.request(p.servo_j(q_rad, t_s, aheadtime, gain, self.robot.firmware))
+        reply = self.motion.request(p.servo_j(q_rad, t_s, aheadtime, gain, self.robot.firmware),
+                                    self.robot.servoj_reply_timeout_s)  # fmt: skip
         self.last_queue_id = int(reply.values[0]) if reply.values else self.last_queue_id
         return self.last_queue_id
 
@@ -168,6 +172,25 @@ class NovaArm:
 
     def stop(self) -> None:
         self.dashboard.request("Stop()")
+
+    def stop_reconnecting(self, within_s: float = 1.0) -> None:
+        """Stop(); if the dashboard link is gone (a reply timeout closes it), reconnect once to deliver it.
+        Nothing else is ever sent on the new connection: motion does not resume by itself."""
+        try:
+            self.stop()
+            return
+        except (ConnectionError, TimeoutError):
+            pass
+        deadline = time.monotonic() + within_s
+        while True:  # the controller frees its one dashboard slot when it notices the old socket closed
+            try:
+                self.dashboard.connect()
+                break
+            except ConnectionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
+        self.stop()
 
     def emergency_stop(self, engage: bool = True) -> None:
         self.dashboard.request(p.simple("EmergencyStop", int(engage)))

@@ -2,7 +2,9 @@
 
 One command in flight at a time: each call sends one command and reads its reply, so a
 ``stop()`` never waits behind queued motion longer than one in-flight reply (ServoJ is
-answered at once with its queue id, not when the motion is done). A lost connection raises
+answered at once with its queue id, not when the motion is done). Each reply is matched on the
+command name it echoes: a line nobody asked for, or a duplicate of an earlier reply, is skipped
+(and counted in ``skipped_replies``) instead of shifting every later reply by one. A lost connection raises
 :class:`ConnectionLostError` and stays lost until :meth:`connect` is called again; nothing
 reconnects, and no motion resumes, by itself.
 """
@@ -34,6 +36,7 @@ class DashboardClient:
         self._pending: list[p.Reply] = []
         self._lock = threading.Lock()
         self.last_error: str | None = None
+        self.skipped_replies = 0
 
     @property
     def connected(self) -> bool:
@@ -73,8 +76,15 @@ class DashboardClient:
         return reply.raise_for_error(command)
 
     def _read_one(self, timeout_s: float, command: str) -> p.Reply:
+        """The reply to ``command``: the next one that echoes its name (Not-TCP-mode answers echo none)."""
+        wanted = _command_name(command)
         deadline = time.monotonic() + timeout_s
-        while not self._pending:
+        while True:
+            while self._pending:
+                reply = self._pending.pop(0)
+                if reply.not_tcp or _command_name(reply.command) == wanted:
+                    return reply
+                self.skipped_replies += 1
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 # The stream is no longer in step with our commands: treat it as lost.
@@ -90,4 +100,7 @@ class DashboardClient:
             if not data:
                 raise self._lost("closed by the controller")
             self._pending.extend(self._reader.feed(data))
-        return self._pending.pop(0)
+
+
+def _command_name(text: str) -> str:
+    return text.strip().split("(", 1)[0].strip().lower()

@@ -47,6 +47,7 @@ IDLE_AFTER_S = 0.1  # RUNNING falls back to ENABLE this long after the queue emp
 COLLISION_ALARM = 117
 OVERSPEED_ALARM = 25  # the mock's id for "joint speed over limit"; Dobot's own number is not in the reference
 PHYSICS_SUBSTEP_S = 0.002
+MAX_PHYSICS_STEP_S = 0.05  # longer stalls of the mock process itself are not caught up
 # Linux's SO_TIMESTAMPNS (= its SCM_TIMESTAMPNS; Python does not name it): the kernel stamps each
 # received segment, so arrival times do not carry this process's own scheduling and GIL delays.
 SO_TIMESTAMPNS = 35
@@ -702,9 +703,12 @@ class MockController:
 
     def _physics_and_feedback(self) -> None:
         period = self.settings.feedback_period_s
-        next_tick = time.monotonic()
+        next_tick = last = time.monotonic()
         while not self._stop.is_set():
-            self._step(period)
+            now = time.monotonic()
+            # the arm's time is wall time: a late step (loaded machine) covers the time that passed
+            self._step(min(max(now - last, 0.0), MAX_PHYSICS_STEP_S))
+            last = now
             if not self._stall_feedback and self._feedback_clients:
                 data = self.build_packet()
                 for conn in list(self._feedback_clients):

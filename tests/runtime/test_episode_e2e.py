@@ -58,11 +58,12 @@ def world_alarms(snapshot) -> str:
     return f"the mock raised {snapshot['overspeed_alarms']} overspeed alarms"
 
 
-def assert_stopped(result, snapshot, reason_part, at_rest=True):
+def assert_stopped(result, snapshot, reason_part, at_rest=True, measured=True):
+    """``measured``: the app could confirm rest from the feedback (not when the feedback is what failed)."""
     assert reason_part.lower() in result.stop_reason.lower(), result.stop_reason
     assert result.faulted
     if at_rest:
-        assert result.stopped_at_rest
+        assert result.stopped_at_rest or not measured
         assert "Stop()" in snapshot["commands"]
         assert snapshot["speed_rad_s"] < 1e-6
 
@@ -126,7 +127,7 @@ def test_each_watchdog_fires_and_stops_the_arm(tmp_path, name):
         return
     # the robot refuses commands in these states, so the stop can only be delivered as far as it accepts
     at_rest = name not in ("robot error", "collision", "e-stop", "queue full", "queue lag")
-    assert_stopped(result, snapshot, reason, at_rest=at_rest)
+    assert_stopped(result, snapshot, reason, at_rest=at_rest, measured=name != "stale feedback")
     assert result.duration_s < 5.0
     verify_recording(result.recording)
 
