@@ -1,63 +1,114 @@
+"""`nova-uad doctor`: the robot checks speak the protocol; the other checks name what is missing."""
+
+import dataclasses
 import socket
 import subprocess
 import sys
 import threading
 import time
 
-from app.config import CONFIG_DIR
+from app.config import CONFIG_DIR, load_config
+from app.doctor import check_dashboard, check_feedback
+from drivers.dobot.dashboard import DashboardClient
+from drivers.mock.controller import MockController
+
+CLI = [sys.executable, "-m", "app.cli"]
 
 
-def run_doctor(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "app.cli", "doctor", "--config", str(CONFIG_DIR / "sim.yaml"), *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+def run_doctor(config, *args):
+    return subprocess.run([*CLI, "doctor", "--config", str(CONFIG_DIR / config), *args], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
 
 
-def test_doctor_reports_closed_robot_port_quickly_and_fails(closed_port):
-    start = time.monotonic()
-    proc = run_doctor(
-        "--set",
-        "robot.address=127.0.0.1",
-        "--set",
-        f"robot.dashboard_port={closed_port}",
-        "--set",
-        f"robot.feedback_port={closed_port}",
-        "--timeout-s",
-        "0.5",
-    )
-    elapsed = time.monotonic() - start
-    assert proc.returncode == 1
-    assert f"FAIL  robot dashboard: 127.0.0.1:{closed_port}" in proc.stdout
-    assert "PASS  python" in proc.stdout
-    assert "Traceback" not in proc.stderr
-    assert elapsed < 30  # generous: the point is that no check waits for an OS-level timeout
-
-
-def test_doctor_passes_robot_checks_when_ports_answer():
-    servers = [socket.create_server(("127.0.0.1", 0)) for _ in range(2)]
+def accept_anything():
+    """A port that accepts every connection and never says a word (as some networks do)."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(0.2)
     stop = threading.Event()
+    held = []
 
-    def accept(srv):
-        srv.settimeout(0.2)
+    def accept():
         while not stop.is_set():
             try:
-                conn, _ = srv.accept()
-                conn.close()
+                held.append(server.accept()[0])
             except OSError:
                 pass
 
-    threads = [threading.Thread(target=accept, args=(s,), daemon=True) for s in servers]
-    for t in threads:
-        t.start()
-    try:
-        d, f = (s.getsockname()[1] for s in servers)
-        proc = run_doctor("--set", f"robot.dashboard_port={d}", "--set", f"robot.feedback_port={f}")
-    finally:
+    threading.Thread(target=accept, daemon=True).start()
+
+    def close():
         stop.set()
-        for s in servers:
-            s.close()
-    assert f"PASS  robot dashboard: 127.0.0.1:{d} answers" in proc.stdout
-    assert f"PASS  robot feedback: 127.0.0.1:{f} answers" in proc.stdout
+        for conn in held:
+            conn.close()
+        server.close()
+
+    return server.getsockname()[1], close
+
+
+def test_a_port_that_accepts_any_connection_is_not_a_robot():
+    port, close = accept_anything()
+    try:
+        proc = run_doctor("sim.yaml", "--set", f"robot.dashboard_port={port}", "--set", f"robot.feedback_port={port}",
+                          "--timeout-s", "0.5")  # fmt: skip
+    finally:
+        close()
+    assert proc.returncode == 1, proc.stdout
+    assert f"FAIL  robot dashboard: 127.0.0.1:{port} accepted the connection but did not answer RobotMode()" in (
+        proc.stdout
+    )
+    assert f"FAIL  robot feedback: 127.0.0.1:{port} connected but sent no valid 1440-byte packet" in proc.stdout
+    assert "Traceback" not in proc.stderr
+
+
+def test_doctor_mock_starts_the_simulator_and_reads_mode_errors_and_feedback():
+    proc = run_doctor("sim.yaml", "--mock")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "answers RobotMode() -> 4 DISABLED" in proc.stdout
+    assert "PASS  robot error state: mode DISABLED, no alarms" in proc.stdout
+    assert "valid packet, robot type 101 (Nova 2)" in proc.stdout
+    for name in ("checkpoint", "tokenizer", "CAN interface", "camera front", "camera wrist", "disk"):
+        assert f"PASS  {name}: " in proc.stdout
+    assert "delivers 224x224 as configured" in proc.stdout
+
+
+def test_real_config_names_every_missing_piece_and_the_closed_robot_quickly(closed_port):
+    start = time.monotonic()
+    proc = run_doctor("real.yaml", "--set", "robot.address=127.0.0.1", "--set", f"robot.dashboard_port={closed_port}",
+                      "--set", f"robot.feedback_port={closed_port}", "--timeout-s", "0.5")  # fmt: skip
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    out = proc.stdout
+    assert "FAIL  checkpoint: /opt/nova-uad/checkpoints/pi05-nova2: no such directory" in out
+    assert "FAIL  tokenizer: /opt/nova-uad/tokenizers/paligemma" in out
+    assert "FAIL  CAN interface: python-can socketcan channel can0 does not open" in out
+    assert "FAIL  camera front: /dev/v4l/by-id/usb-Intel_R__RealSense_TM__Depth_Camera_455_SERIAL" in out
+    assert f"FAIL  robot dashboard: dashboard 127.0.0.1:{closed_port}: cannot connect" in out
+    assert "nova-uad doctor --mock" in out  # the loopback hint
+    assert time.monotonic() - start < 60  # no check waits for an OS-level timeout
+
+
+def test_a_dashboard_held_by_another_client_is_said_plainly():
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    with MockController() as mock:
+        robot = dataclasses.replace(cfg.robot, dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port)
+        other = DashboardClient("127.0.0.1", mock.dashboard_port)
+        other.connect()
+        other.request("RobotMode()")  # the other client is in
+        try:
+            (taken,) = check_dashboard(robot, 0.5)
+        finally:
+            other.close()
+        assert not taken.ok and "one client at a time" in taken.detail
+        time.sleep(0.3)  # the mock notices the other client left
+        ok, errors = check_dashboard(robot, 0.5)
+        assert ok.ok and errors.ok
+        mock.enter_error(22)
+        _, errors = check_dashboard(robot, 0.5)
+        assert not errors.ok and "22" in errors.detail
+        mock.press_estop(True)
+        feedback = check_feedback(robot, 0.5)
+        assert feedback.ok and "E-stop ACTIVE" in feedback.detail
+
+
+def test_top_level_help_says_when_to_use_doctor_mock():
+    proc = subprocess.run([*CLI, "--help"], capture_output=True, text=True, timeout=60)
+    assert "doctor --mock" in proc.stdout and "bringup" in proc.stdout
