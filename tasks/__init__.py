@@ -49,26 +49,42 @@ class Task:
         return sets
 
 
-def _fail(path: Path, key: str, msg: str):
-    raise UserError(f"{path}: {key}: {msg}")
+def _where(path: Path, mark) -> str:
+    """FILE:LINE:COLUMN (1-based) of a YAML mark, as compilers print it."""
+    return f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else f"{path}:1:1"
+
+
+def _marks(node) -> dict[str, tuple]:
+    """Each top-level key's (key mark, value mark), to point a message at the offending line."""
+    if not isinstance(node, yaml.MappingNode):
+        return {}
+    return {k.value: (k.start_mark, v.start_mark) for k, v in node.value if isinstance(k, yaml.ScalarNode)}
 
 
 def load_task(path: Path) -> Task:
+    text = path.read_text()
     try:
-        data = yaml.safe_load(path.read_text())
+        marks = _marks(yaml.compose(text))
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise UserError(f"{path}: YAML syntax error: {getattr(exc, 'problem', exc)}") from None
+        mark = getattr(exc, "problem_mark", None)
+        raise UserError(f"{_where(path, mark)}: YAML syntax error: {getattr(exc, 'problem', exc)}") from None
     if not isinstance(data, dict):
-        raise UserError(f"{path}: a task file is a mapping of keys")
+        raise UserError(f"{path}:1:1: a task file is a mapping of keys")
+
+    def _fail(key: str, msg: str, at_key: bool = False):
+        key_mark, value_mark = marks.get(key, (None, None))
+        raise UserError(f"{_where(path, key_mark if at_key else value_mark)}: {key}: {msg}")
+
     for key in data:
         if key not in KEYS:
-            _fail(path, key, f"unknown key; allowed: {', '.join(sorted(KEYS))}")
+            _fail(key, f"unknown key; allowed: {', '.join(sorted(KEYS))}", at_key=True)
     for key in ("instruction", "reset", "success"):
         if not isinstance(data.get(key), str) or not data[key].strip():
-            _fail(path, key, "required text")
+            _fail(key, "required text")
     limit = data.get("time_limit_s")
     if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not 1 <= limit <= 3600:
-        _fail(path, "time_limit_s", f"bad value {limit!r}; expected seconds in [1, 3600]")
+        _fail("time_limit_s", f"bad value {limit!r}; expected seconds in [1, 3600]")
     home = data.get("home_joints_rad")
     if home is not None:
         if (
@@ -76,13 +92,13 @@ def load_task(path: Path) -> Task:
             or len(home) != 6
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in home)
         ):
-            _fail(path, "home_joints_rad", f"bad value {home!r}; expected 6 finite joint angles in rad")
+            _fail("home_joints_rad", f"bad value {home!r}; expected 6 finite joint angles in rad")
     overrides = data.get("overrides") or {}
     if not isinstance(overrides, dict):
-        _fail(path, "overrides", "expected a mapping of config keys to values")
+        _fail("overrides", "expected a mapping of config keys to values")
     verified = data.get("instruction_verified", False)
     if not isinstance(verified, bool):
-        _fail(path, "instruction_verified", "expected true or false")
+        _fail("instruction_verified", "expected true or false")
     return Task(
         name=path.stem, instruction=data["instruction"].strip(), instruction_verified=verified,
         time_limit_s=float(limit), reset=data["reset"].strip(), success=data["success"].strip(),
@@ -92,8 +108,15 @@ def load_task(path: Path) -> Task:
     )  # fmt: skip
 
 
-def all_tasks(directory: Path = TASK_DIR) -> dict[str, Task]:
-    return {p.stem: load_task(p) for p in sorted(directory.glob("*.yaml"))}
+def load_tasks(directory: Path = TASK_DIR) -> tuple[dict[str, Task], list[str]]:
+    """(the good tasks by name, one message per broken task file): one bad file hides no other."""
+    good, broken = {}, []
+    for path in sorted(directory.glob("*.yaml")):
+        try:
+            good[path.stem] = load_task(path)
+        except UserError as exc:
+            broken.append(str(exc))
+    return good, broken
 
 
 def get_task(name: str, directory: Path = TASK_DIR) -> Task:
