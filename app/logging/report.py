@@ -4,7 +4,9 @@ Success rate: successes over labelled success/failure episodes (discards and unl
 not count), with its Wilson 95% interval. AAL and DBL: means over episodes with episode-bootstrap
 95% intervals (8,000 resamples, percentile), leaving out warm-up episodes as the paper does;
 success rates count every labelled episode. Speedup and the change in success rate are against a
-reference mode.
+reference mode. Every figure is printed with the number of episodes it rests on; an interval from
+fewer than MIN_INTERVAL_EPISODES episodes is "n/a" (a bootstrap of one episode has zero width and
+would look certain).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from app.logging.records import RunDir
 Z95 = 1.959963984540054
 BOOTSTRAP_RESAMPLES = 8000
 MODE_ORDER = ("vanilla", "n1", "rtc", "uad")
+MIN_INTERVAL_EPISODES = 2
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -36,7 +39,7 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 
 def bootstrap_mean_interval(values, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> tuple[float, float]:
     data = np.asarray(values, dtype=float)
-    if data.size == 0:
+    if data.size < MIN_INTERVAL_EPISODES:
         return (math.nan, math.nan)
     rng = np.random.default_rng(seed)
     means = data[rng.integers(0, data.size, size=(resamples, data.size))].mean(axis=1)
@@ -56,6 +59,8 @@ class Row:
     aal_ci: tuple[float, float]
     dbl_ms: float
     dbl_ci: tuple[float, float]
+    unlabelled: int = 0  # recorded but not labelled yet: in no success rate
+    discarded: int = 0
     network_ms: float = math.nan  # remote inference: the link's share per chunk
     speedup: float = math.nan
     success_change: float = math.nan
@@ -74,6 +79,8 @@ def _row(task: str, mode: str, records: list[dict]) -> Row:
         success_ci=wilson_interval(successes, len(labelled)), latency_episodes=len(timed),
         aal_ms=float(np.mean(aal)) if aal else math.nan, aal_ci=bootstrap_mean_interval(aal),
         dbl_ms=float(np.mean(dbl)) if dbl else math.nan, dbl_ci=bootstrap_mean_interval(dbl),
+        unlabelled=sum(r.get("label") is None for r in records),
+        discarded=sum(r.get("label") == "discard" for r in records),
         network_ms=float(np.mean(net)) if net else math.nan,
     )  # fmt: skip
 
@@ -101,12 +108,12 @@ def _pct(x: float) -> str:
 
 def _ci(ci: tuple[float, float], pct: bool = False) -> str:
     if any(math.isnan(v) for v in ci):
-        return "-"
+        return "n/a"
     return f"[{_pct(ci[0])}, {_pct(ci[1])}]" if pct else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
 
 
-HEADER = ["task", "mode", "n", "success", "success 95% CI", "AAL ms", "AAL 95% CI", "DBL ms", "DBL 95% CI",
-          "link ms", "speedup", "success change"]  # fmt: skip
+HEADER = ["task", "mode", "n labelled", "success", "success 95% CI", "n latency", "AAL ms", "AAL 95% CI", "DBL ms",
+          "DBL 95% CI", "link ms", "speedup", "success change", "unlabelled", "discarded"]  # fmt: skip
 
 
 def _cells(r: Row) -> list[str]:
@@ -114,9 +121,9 @@ def _cells(r: Row) -> list[str]:
         return "-" if math.isnan(x) else fmt.format(x)
 
     change = "-" if math.isnan(r.success_change) else f"{100 * r.success_change:+.0f} pt"
-    return [r.task, r.mode, str(r.labelled), _pct(r.success_rate), _ci(r.success_ci, pct=True), num(r.aal_ms),
-            _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.network_ms), num(r.speedup, "{:.2f}x"),
-            change]  # fmt: skip
+    return [r.task, r.mode, str(r.labelled), _pct(r.success_rate), _ci(r.success_ci, pct=True),
+            str(r.latency_episodes), num(r.aal_ms), _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.network_ms),
+            num(r.speedup, "{:.2f}x"), change, str(r.unlabelled), str(r.discarded)]  # fmt: skip
 
 
 def as_table(rows: list[Row]) -> str:
@@ -129,8 +136,10 @@ def as_markdown(rows: list[Row], reference: str) -> str:
     lines = [f"# nova-uad report (reference mode: {reference})", "",
              "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]  # fmt: skip
     lines += ["| " + " | ".join(_cells(r)) + " |" for r in rows]
-    lines += ["", "Success: Wilson 95% interval over labelled episodes. AAL/DBL: episode bootstrap, 8,000 resamples, "
-              "warm-up episodes left out."]  # fmt: skip
+    lines += ["", "Success: Wilson 95% interval over the `n labelled` episodes (success or failure; unlabelled and "
+              "discarded ones are counted in their own columns and in no rate). AAL/DBL: means over the `n latency` "
+              "episodes (warm-up and discarded ones left out), episode bootstrap with 8,000 resamples; an interval "
+              f"from fewer than {MIN_INTERVAL_EPISODES} episodes is n/a."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -139,11 +148,19 @@ def as_csv(rows: list[Row]) -> str:
     w = csv.writer(out)
     w.writerow(["task", "mode", "labelled", "successes", "success_rate", "success_lo", "success_hi", "latency_episodes",
                 "aal_ms", "aal_lo", "aal_hi", "dbl_ms", "dbl_lo", "dbl_hi", "network_ms", "speedup",
-                "success_change"])  # fmt: skip
+                "success_change", "unlabelled", "discarded"])  # fmt: skip
     for r in rows:
         w.writerow([r.task, r.mode, r.labelled, r.successes, r.success_rate, *r.success_ci, r.latency_episodes,
-                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.network_ms, r.speedup, r.success_change])  # fmt: skip
+                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.network_ms, r.speedup, r.success_change,
+                    r.unlabelled, r.discarded])  # fmt: skip
     return out.getvalue()
+
+
+def plot_title(rows: list[Row]) -> str:
+    """Which tasks and modes the figure shows and how many labelled episodes it rests on."""
+    overall = [r for r in rows if r.task == "overall"]
+    tasks = sorted({r.task for r in rows if r.task != "overall"})
+    return f"{', '.join(tasks)}: {' vs '.join(r.mode for r in overall)}, n={sum(r.labelled for r in overall)} labelled"
 
 
 def plot(rows: list[Row], path: Path) -> None:
@@ -158,8 +175,10 @@ def plot(rows: list[Row], path: Path) -> None:
     for r in overall:
         sr = 100 * (0 if math.isnan(r.success_rate) else r.success_rate)
         yerr = [[sr - 100 * r.success_ci[0]], [100 * r.success_ci[1] - sr]] if r.labelled else None
-        xerr = [[r.aal_ms - r.aal_ci[0]], [r.aal_ci[1] - r.aal_ms]]
-        ax.errorbar(r.aal_ms, sr, xerr=xerr, yerr=yerr, fmt="o", capsize=4, label=r.mode)
+        xerr = None if math.isnan(r.aal_ci[0]) else [[r.aal_ms - r.aal_ci[0]], [r.aal_ci[1] - r.aal_ms]]
+        label = f"{r.mode} (n={r.labelled} labelled, {r.latency_episodes} timed)"
+        ax.errorbar(r.aal_ms, sr, xerr=xerr, yerr=yerr, fmt="o", capsize=4, label=label)
+    ax.set_title(plot_title(rows), fontsize=9)
     ax.set_xlabel("AAL (ms)")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)

@@ -9,7 +9,15 @@ from scipy import stats
 
 from app.errors import UserError
 from app.logging.records import RunDir, read_episodes
-from app.logging.report import as_csv, as_markdown, bootstrap_mean_interval, build_report, wilson_interval
+from app.logging.report import (
+    as_csv,
+    as_markdown,
+    bootstrap_mean_interval,
+    build_report,
+    plot,
+    plot_title,
+    wilson_interval,
+)
 
 
 def rec(task, mode, index, label, aal, dbl=10.0, warmup=False):
@@ -84,3 +92,19 @@ def test_a_torn_last_line_is_the_lost_episode_not_an_error(tmp_path):
     with open(run.path / "episodes.jsonl", "a") as f:
         f.write('{"task": "button", "ind')
     assert [r["index"] for r in run.episodes()] == [0]
+
+
+def test_one_episode_gives_no_interval_and_every_figure_shows_its_n(tmp_path):
+    records = [rec("button", "uad", 0, "success", 9.7), rec("button", "uad", 1, None, 9.9, warmup=True),
+               rec("button", "uad", 2, "discard", 30.0)]  # fmt: skip
+    rows = build_report([make_run(tmp_path, "u", records)])
+    row = next(r for r in rows if r.task == "button")
+    assert math.isnan(row.aal_ci[0]) and row.latency_episodes == 1  # one timed episode: no interval
+    assert (row.unlabelled, row.discarded) == (1, 1)
+    md = as_markdown(rows, "vanilla")
+    header = md.splitlines()[2]
+    assert "n labelled" in header and "n latency" in header and "unlabelled" in header and "discarded" in header
+    assert "| button | uad | 1 | 100% |" in md and "| 1 | 9.7 | n/a |" in md and "[9.7, 9.7]" not in md
+    assert plot_title(rows) == "button: uad, n=1 labelled"
+    plot(rows, tmp_path / "tradeoff.png")
+    assert (tmp_path / "tradeoff.png").stat().st_size > 0
