@@ -10,9 +10,12 @@ import argparse
 import sys
 from pathlib import Path
 
+from app.argtypes import bounded
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
 from app.errors import MotionStopped, UserError
 from drivers.dobot.protocol import DobotError
+
+SECONDS = bounded(float, 0, 3600, lo_open=True)  # a duration option: positive, at most an hour
 
 
 def _add_config_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
@@ -37,7 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
             "Run a pi0.5 policy on a Dobot Nova 2 with Urgency-Aware Denoising. "
             "Configs live in configs/ (sim.yaml: everything mocked on loopback; real.yaml: the lab arm)."
         ),
-        epilog="Start with `nova-uad config validate configs/sim.yaml` and `nova-uad doctor --config FILE`.",
+        epilog=(
+            "Start with `nova-uad config validate FILE`, then `nova-uad doctor --mock` to try everything on the "
+            "simulator (it starts the mock itself) or `nova-uad doctor --config FILE` against the real arm. A new arm: "
+            "`nova-uad bringup --config FILE` once before the first `run`."
+        ),
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -52,12 +59,17 @@ def build_parser() -> argparse.ArgumentParser:
         "doctor",
         help="check this machine and the configured hardware: a pass/fail line per check",
         description=(
-            "Checks Python, torch/CUDA, lerobot, the configured cameras, whether the robot answers on its "
-            "dashboard and feedback ports, and free disk for recordings. Exits non-zero if any check fails."
+            "Checks Python, torch/CUDA, lerobot, the checkpoint and tokenizer, the CAN interface, each camera "
+            "(a frame at the configured size), the robot over its protocol with read-only commands (RobotMode() and "
+            "GetErrorID() on the dashboard, one feedback packet), free disk and real-time scheduling. Exits 1 if "
+            "any check fails. Use --mock on a development machine (it starts the simulator for the check); leave "
+            "it out against a real arm, or against `nova-uad mock` running in another terminal."
         ),
     )
     _add_config_args(doc)
-    doc.add_argument("--timeout-s", type=float, default=1.0, help="TCP connect timeout per port (default 1 s)")
+    doc.add_argument("--mock", action="store_true", help="start the mock controller for the check (sim configs)")
+    doc.add_argument("--timeout-s", type=bounded(float, 0, 60, lo_open=True), default=1.0,
+                     help="connect and reply timeout per robot port (default 1 s)")
 
     tiny = sub.add_parser(
         "make-tiny-policy",
@@ -69,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     tiny.add_argument("directory", help="output directory, e.g. models/tiny-pi05")
-    tiny.add_argument("--seed", type=int, default=0)
+    tiny.add_argument("--seed", type=bounded(int, 0, 2**32 - 1), default=0)
     tiny.add_argument("--force", action="store_true", help="overwrite an existing checkpoint in DIR")
     _add_config_args(tiny)
 
@@ -90,23 +102,25 @@ def build_parser() -> argparse.ArgumentParser:
         )
         b.add_argument("--json", action="store_true", help="print one JSON object")
         if name == "inference":
-            b.add_argument("--repeats", type=int, default=20, help="timed chunks per mode (default 20)")
-            b.add_argument("--num-urgent", type=int, default=4, help="U for the UAD row (default 4)")
+            b.add_argument("--repeats", type=bounded(int, 1, 10000), default=20,
+                           help="timed chunks per mode (default 20)")
+            b.add_argument("--num-urgent", type=bounded(int, 1, 49), default=4, help="U for the UAD row (default 4)")
         else:
-            b.add_argument("--seeds", type=int, default=3, help="observations and noises averaged (default 3)")
+            b.add_argument("--seeds", type=bounded(int, 1, 100), default=3,
+                           help="observations and noises averaged (default 3)")
     control = bench_sub.add_parser(
         "control",
         help="IK, Ruckig update and a full control tick (action -> IK -> limits -> Ruckig -> command): median, p99",
     )
     _add_config_args(control)
-    control.add_argument("--ticks", type=int, default=5000, help="servo ticks timed (default 5000)")
+    control.add_argument("--ticks", type=bounded(int, 1, 10**7), default=5000, help="servo ticks timed (default 5000)")
     control.add_argument("--json", action="store_true", help="print one JSON object")
     latency = bench_sub.add_parser(
         "latency",
         help="AAL, DBL, speedup and servo period for vanilla N, N=1, RTC and UAD through the runtime on the mock",
     )
     _add_config_args(latency)
-    latency.add_argument("--seconds", type=float, default=8.0, help="episode length per mode (default 8 s)")
+    latency.add_argument("--seconds", type=SECONDS, default=8.0, help="episode length per mode (default 8 s)")
     latency.add_argument(
         "--policy",
         default="sleeping",
@@ -115,13 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     latency.add_argument("--json", action="store_true", help="print one JSON object")
     remote = bench_sub.add_parser("remote", help="AAL and DBL local vs remote (gRPC, loopback) at 0, 5, 20 ms RTT")
     _add_config_args(remote)
-    remote.add_argument("--seconds", type=float, default=5.0, help="episode length per setup (default 5 s)")
+    remote.add_argument("--seconds", type=SECONDS, default=5.0, help="episode length per setup (default 5 s)")
     remote.add_argument("--json", action="store_true", help="print one JSON object")
     driver = bench_sub.add_parser(
         "driver", help="feedback period p50/p99/max, packet parse time, ServoJ round trip (mock on loopback)"
     )
-    driver.add_argument("--seconds", type=float, default=5.0, help="feedback timed for this long (default 5)")
-    driver.add_argument("--round-trips", type=int, default=500, help="ServoJ round trips timed (default 500)")
+    driver.add_argument("--seconds", type=SECONDS, default=5.0, help="feedback timed for this long (default 5)")
+    driver.add_argument("--round-trips", type=bounded(int, 1, 10**6), default=500,
+                        help="ServoJ round trips timed (default 500)")
     driver.add_argument("--json", action="store_true", help="print one JSON object")
 
     ep = sub.add_parser(
@@ -134,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config_args(ep)
     ep.add_argument("--mode", choices=("uad", "vanilla", "n1", "rtc"), help="override uad.mode")
-    ep.add_argument("--seconds", type=float, default=5.0, help="episode length (default 5 s)")
+    ep.add_argument("--seconds", type=SECONDS, default=5.0, help="episode length (default 5 s)")
     ep.add_argument("--instruction", default="press the button", help="the language instruction")
     ep.add_argument("--mock", action="store_true", help="start the mock controller, gripper and cameras (sim)")
     ep.add_argument("--runs-dir", default=None, help="where recordings go (default: logging.run_dir)")
@@ -147,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune = sub.add_parser("tune-u", help="measure the smallest U that hides the tail (paper App. C); writes an overlay")
     _add_config_args(tune)
     tune.add_argument("--output", help="overlay file to write (default: configs/tuned/<robot.id>-u.yaml)")
-    tune.add_argument("--trials", type=int, default=5, help="chunks measured per U (default 5)")
+    tune.add_argument("--trials", type=bounded(int, 1, 1000), default=5, help="chunks measured per U (default 5)")
 
     run = sub.add_parser(
         "run",
@@ -159,21 +174,23 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     run.add_argument("--task", help="task name (nova-uad tasks lists them)")
-    run.add_argument("--episodes", type=int, default=20, help="finished episodes wanted; discards do not count")
+    run.add_argument("--episodes", type=bounded(int, 1, 10000),
+                     help="finished episodes wanted in all (default 20; with --resume the run's); discards don't count")
     run.add_argument("--mode", choices=("uad", "vanilla", "n1", "rtc"), help="override uad.mode")
     _add_config_args(run)
     run.add_argument("--runs-dir", help="folder runs are written under (default: logging.run_dir, runs/)")
     run.add_argument("--resume", metavar="RUN", help="continue the run in this directory where it stopped")
     run.add_argument("--non-interactive", action="store_true", help="ask nothing; leave labels empty for later")
     run.add_argument("--mock", action="store_true", help="on the mock (controller, gripper, cameras) instead")
-    run.add_argument("--time-limit-s", type=float, help="override the task's episode time limit")
+    run.add_argument("--time-limit-s", type=bounded(float, 1, 3600), help="override the task's episode time limit")
     run.add_argument("--sleeping-policy", action="store_true", help=argparse.SUPPRESS)
 
-    sub.add_parser("tasks", help="list the tasks with their instructions")
+    tasks = sub.add_parser("tasks", help="list the tasks with their instructions; name each broken task file")
+    tasks.add_argument("--tasks-dir", help=argparse.SUPPRESS)
 
     label = sub.add_parser("label", help="set or correct an episode's label")
     label.add_argument("run", help="run directory")
-    label.add_argument("episode", type=int, help="episode index")
+    label.add_argument("episode", help="the episode's index or its id (the hex in episode-<id>.json)")
     label.add_argument("label", choices=("success", "failure", "discard"))
     label.add_argument("--note", help="replace the episode's note")
 
@@ -199,6 +216,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_calibration_arguments(sub)
 
+    bringup = sub.add_parser(
+        "bringup",
+        help="a guided first session on a new arm: checks what the reference leaves unverified; writes a record",
+        description=(
+            "One step at a time, each confirmed by the operator, at reduced speed: robot type and mode read back, "
+            "E-stop press and release (settles the bit's polarity), the drag button, a 2-degree ServoJ move of each "
+            "joint measured against the command, the smallest ServoJ t the controller accepts, the gripper opening "
+            "and closing. Writes configs/calibration/<robot.id>.bringup.yaml; `run` warns on a real arm without one. "
+            "With --mock the simulator plays the operator's part and nothing is asked."
+        ),
+    )
+    _add_config_args(bringup)
+    bringup.add_argument("--mock", action="store_true", help="on the simulator, non-interactively")
+    bringup.add_argument("--calibration-dir", help=argparse.SUPPRESS)
+
     from drivers.mock.standalone import add_arguments
 
     mock = sub.add_parser(
@@ -223,15 +255,9 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from app.doctor import run_checks
+    from app.doctor import run_doctor
 
-    cfg = load_config(args.config, args.overrides)
-    failed = 0
-    for check in run_checks(cfg, timeout_s=args.timeout_s):
-        print(f"{'PASS' if check.ok else 'FAIL'}  {check.name}: {check.detail}")
-        failed += not check.ok
-    print(f"{failed} check(s) failed" if failed else "all checks passed")
-    return 1 if failed else 0
+    return run_doctor(load_config(args.config, args.overrides), args.mock, args.timeout_s)
 
 
 def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
@@ -264,26 +290,40 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if not args.task and not args.resume:
         raise UserError("run needs --task NAME (or --resume RUN); nova-uad tasks lists the tasks")
-    if args.episodes < 1:
-        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
     return run_task_command(args)
 
 
 def cmd_tasks(args: argparse.Namespace) -> int:
-    from tasks import all_tasks
+    from tasks import TASK_DIR, load_tasks
 
-    for task in all_tasks().values():
+    good, broken = load_tasks(Path(args.tasks_dir) if args.tasks_dir else TASK_DIR)
+    for task in good.values():
         mark = "" if task.instruction_verified else "  (instruction unverified)"
         print(f"{task.name:<8} {task.time_limit_s:>4.0f} s  {task.instruction!r}{mark}")
         if task.description:
             print(f"{'':<8}          {task.description}")
-    return 0
+    for problem in broken:
+        print(f"error: {problem}", file=sys.stderr)
+    return 2 if broken else 0
+
+
+def _episode_index(run, episode: str) -> int:
+    """The index of the episode named by its index or its id."""
+    records = run.episodes()
+    by_id = [r["index"] for r in records if r.get("episode_id") == episode]
+    if by_id:
+        return by_id[-1]
+    if episode.isdigit() and any(r["index"] == int(episode) for r in records):
+        return int(episode)
+    known = ", ".join(f"{r['index']} ({r.get('episode_id', '?')})" for r in records) or "none"
+    raise UserError(f"{run.path}: no episode {episode} (index or id; episodes: {known})")
 
 
 def cmd_label(args: argparse.Namespace) -> int:
     from app.logging.records import RunDir
 
-    record = RunDir.open(args.run).set_label(args.episode, args.label, args.note)
+    run = RunDir.open(args.run)
+    record = run.set_label(_episode_index(run, args.episode), args.label, args.note)
     print(
         f"episode {record['index']} of {args.run}: {record['label']}"
         + (f" ({record['note']})" if record.get("note") else "")
@@ -321,6 +361,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from calibration.cli import run
 
     return run(args)
+
+
+def cmd_bringup(args: argparse.Namespace) -> int:
+    from app.bringup import run_bringup
+
+    return run_bringup(load_config(args.config, args.overrides, calibration_dir=args.calibration_dir), args)
 
 
 def cmd_mock(args: argparse.Namespace) -> int:
@@ -365,6 +411,7 @@ COMMANDS = {
     "label": cmd_label,
     "report": cmd_report,
     "calibrate": cmd_calibrate,
+    "bringup": cmd_bringup,
     "serve": cmd_serve,
 }
 

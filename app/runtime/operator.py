@@ -1,10 +1,12 @@
 """`nova-uad run --task NAME`: the operator's loop of reset, home, episode and label.
 
-Pre-flight checks first (robot reachable and enabled with no error, cameras delivering, policy
-loaded, enough disk), then per episode: the task's reset instructions, a slow move to the home
-pose through ``move_to_joints``, the episode until its time limit or until the operator ends it
-(``e`` + Enter, or Ctrl-C: a controlled stop either way), and the label prompt. Each finished
-episode is appended to ``episodes.jsonl`` at once; ``--resume RUN`` continues a run.
+Config and task errors are reported before torch or LeRobot is imported; then come the cheap
+pre-flight checks (robot reachable and enabled with no error, cameras delivering, enough disk),
+the confirmation of an unverified instruction and the policy load; then per episode: the task's
+reset instructions, a slow move to the home pose through ``move_to_joints``, the episode until
+its time limit or until the operator ends it (``e`` + Enter, or Ctrl-C: a controlled stop either
+way), and the label prompt. Each finished episode is appended to ``episodes.jsonl`` at once;
+``--resume RUN`` continues a run.
 """
 
 from __future__ import annotations
@@ -20,18 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import REPO_ROOT, Config, dump_yaml, load_config
+from app.config import DEFAULT_CONFIG, REPO_ROOT, Config, dump_yaml, load_config
 from app.control.motion import move_to_joints
 from app.control.safety import SafetyViolation
 from app.errors import UserError
 from app.logging.records import RunDir, checkpoint_identity, code_version
-from app.runtime.episode import EpisodeRunner, connect_hardware
-from app.runtime.session import SimWorld, build_engine
 from drivers.dobot.protocol import DobotError
 from tasks import Task, get_task
 
 MIN_FREE_DISK_BYTES = 2 * 1024**3
 END_KEY = "e"
+PIPED_PROGRESS_PERIOD_S = 5.0  # without a terminal: one progress line this often instead of a live status line
 
 
 class Operator:
@@ -42,6 +43,7 @@ class Operator:
         self.out = stream_out or sys.stdout
         self._lines: queue.Queue = queue.Queue()
         self._peeked: str | None = None
+        self._last_progress = -PIPED_PROGRESS_PERIOD_S
         if interactive:
             source = stream_in or sys.stdin
             threading.Thread(target=self._read, args=(source,), daemon=True, name="operator-input").start()
@@ -80,9 +82,15 @@ class Operator:
         return False
 
     def status(self, text: str) -> None:
+        """A live status line on a terminal; piped (systemd, CI, tee), one line every few seconds."""
         if self.out.isatty():
             self.out.write("\r" + text.ljust(100)[:100])
             self.out.flush()
+            return
+        now = time.monotonic()
+        if text and now - self._last_progress >= PIPED_PROGRESS_PERIOD_S:
+            self._last_progress = now
+            self.say(text)
 
     def label(self) -> tuple[str | None, str]:
         if not self.interactive:
@@ -98,7 +106,7 @@ class Operator:
         return label, note
 
 
-def preflight(cfg: Config, hw, loaded, run_base: Path, say) -> None:
+def preflight(cfg: Config, hw, run_base: Path, say) -> None:
     state = hw.arm.state()
     if state.error or state.estop or not state.enabled:
         raise UserError(f"pre-flight: robot not ready (mode {state.mode_name}{', E-stop' if state.estop else ''})")
@@ -114,8 +122,6 @@ def preflight(cfg: Config, hw, loaded, run_base: Path, say) -> None:
                     raise UserError(f"pre-flight: {exc}") from None
                 time.sleep(0.05)
         say(f"pre-flight: camera {name} delivering {frame.shape[1]}x{frame.shape[0]}")
-    if loaded is not None:
-        say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
     free = shutil.disk_usage(run_base).free
     if free < MIN_FREE_DISK_BYTES:
         raise UserError(f"pre-flight: only {free / 1024**3:.1f} GiB free under {run_base}")
@@ -149,14 +155,42 @@ def _episode_record(task: Task, index: int, result, label, note) -> dict:
     }  # fmt: skip
 
 
+def _resume_target(args, run: RunDir) -> int:
+    """The run's recorded settings win; a flag that contradicts them is refused, --episodes is the new total."""
+    meta = run.meta
+    contradictions = []
+    if args.task and args.task != meta["task"]:
+        contradictions.append(f"--task {args.task} (the run's task is {meta['task']})")
+    if args.mode and args.mode != meta["mode"]:
+        contradictions.append(f"--mode {args.mode} (the run's mode is {meta['mode']})")
+    if args.mock and not meta.get("mock", False):
+        contradictions.append("--mock (the run is on the real arm)")
+    if args.config != str(DEFAULT_CONFIG):
+        contradictions.append(f"--config {args.config} (the run's config.yaml is used)")
+    if args.overrides:
+        contradictions.append(f"--set {' '.join(args.overrides)} (the run's config.yaml is used)")
+    if contradictions:
+        raise UserError(f"--resume {run.path}: refusing {'; '.join(contradictions)}; leave these flags out")
+    return args.episodes if args.episodes is not None else int(meta["episodes"])
+
+
+def _warn_without_bringup(cfg: Config, say) -> None:
+    from app.bringup import bringup_passed, bringup_record_path
+
+    if not bringup_passed(cfg.robot.id):
+        say(f"WARNING: no passed bring-up record {bringup_record_path(cfg.robot.id)} for robot {cfg.robot.id}: the "
+            "E-stop polarity, the smallest ServoJ t and the gripper's frames are unverified on this arm; run "
+            "`nova-uad bringup --config FILE` first")  # fmt: skip
+
+
 def run_task_command(args) -> int:
+    # Cheap checks first: a config or task typo is reported before torch and LeRobot are imported.
     if args.resume:
         run = RunDir.open(args.resume)
-        meta = run.meta
-        task = get_task(meta["task"])
+        target = _resume_target(args, run)
+        task = get_task(run.meta["task"])
         cfg = load_config(run.path / "config.yaml")
-        mock = meta.get("mock", False)
-        target = int(meta["episodes"])
+        mock = run.meta.get("mock", False)
     else:
         task = get_task(args.task)
         overrides = [*task.config_overrides(), *args.overrides]
@@ -164,25 +198,26 @@ def run_task_command(args) -> int:
             overrides.append(f"uad.mode={args.mode}")
         cfg = load_config(args.config, overrides)
         mock = args.mock
-        target = args.episodes
+        target = args.episodes if args.episodes is not None else 20
         run = None
     time_limit = args.time_limit_s or task.time_limit_s
     operator = Operator(interactive=not args.non_interactive)
     say = operator.say
-    if not task.instruction_verified and not mock:
-        if args.non_interactive:
-            raise UserError(f"task {task.name}: instruction {task.instruction!r} is unverified; confirm it "
-                            "interactively before running it on the real arm")  # fmt: skip
-        answer = operator.ask(f"task {task.name}: the instruction {task.instruction!r} is not verified against the "
-                              "checkpoint's finetuning prompts. Type yes to use it: ")  # fmt: skip
-        if answer.lower() != "yes":
-            raise UserError("instruction not confirmed; nothing was run")
+    confirm_instruction = not task.instruction_verified and not mock
+    if confirm_instruction and args.non_interactive:
+        raise UserError(f"task {task.name}: instruction {task.instruction!r} is unverified; confirm it "
+                        "interactively before running it on the real arm")  # fmt: skip
+    if not mock:
+        _warn_without_bringup(cfg, say)
+    if run is not None and len(run.finished()) >= target:
+        say(f"{len(run.finished())} of {target} episodes finished; nothing to do")
+        say(f"run directory: {run.path}")
+        return 0
 
-    loaded = None
     from app.policy.loading import load_policy, resolve
+    from app.runtime.episode import connect_hardware
+    from app.runtime.session import SimWorld, build_engine
 
-    if not args.sleeping_policy and not cfg.policy.remote:
-        loaded = load_policy(cfg.policy)
     base = Path(args.runs_dir) if args.runs_dir else (REPO_ROOT / cfg.logging.run_dir)
     base.mkdir(parents=True, exist_ok=True)
     world = SimWorld(cfg) if mock else contextlib.nullcontext()
@@ -191,7 +226,16 @@ def run_task_command(args) -> int:
         hw = connect_hardware(run_cfg, SimWorld.synthetic_factory if mock else None)
         engine = None
         try:
-            preflight(run_cfg, hw, loaded, base, say)
+            preflight(run_cfg, hw, base, say)
+            if confirm_instruction:
+                answer = operator.ask(f"task {task.name}: the instruction {task.instruction!r} is not verified against "
+                                      "the checkpoint's finetuning prompts. Type yes to use it: ")  # fmt: skip
+                if answer.lower() != "yes":
+                    raise UserError("instruction not confirmed; nothing was run")
+            loaded = None
+            if not args.sleeping_policy and not cfg.policy.remote:
+                loaded = load_policy(cfg.policy)
+                say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
             engine, parameters = build_engine(run_cfg, loaded, (0.13, 0.02) if args.sleeping_policy else None, say)
             if run is None:
                 run_id = f"{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{task.name}-{cfg.uad.mode}"
@@ -224,6 +268,8 @@ def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, targ
             operator.ask(f"reset: {task.reset}\npress Enter when the scene is ready ")
         say("moving to the home pose ...")
         move_home(cfg, hw, task)
+        from app.runtime.episode import EpisodeRunner
+
         runner = EpisodeRunner(cfg, engine, hw, task.instruction, run.path, parameters)
         start = time.monotonic()
         last_status = [0.0]

@@ -11,9 +11,15 @@ import pytest
 
 from app.config import CONFIG_DIR
 from app.logging.records import RunDir
+from drivers.mock.controller import MockSettings
+from drivers.mock.process import MockProcess
 
 CLI = [sys.executable, "-m", "app.cli"]
 BASE = [*CLI, "run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
+
+
+SIM_CAMERAS = ("[{name: front, source: synthetic, width: 224, height: 224, fps: 30}, "
+               "{name: wrist, source: synthetic, width: 224, height: 224, fps: 30}]")
 
 
 def last_line(text):
@@ -77,9 +83,12 @@ def test_killed_run_resumes_without_losing_or_duplicating(tmp_path):
 def test_label_command_sets_and_refuses(tmp_path):
     run = RunDir.create(tmp_path, "r1", {"task": "button", "mode": "uad", "episodes": 1}, "x: 1\n")
     run.append({"task": "button", "index": 0, "mode": "uad", "label": None, "aal_ms": 1.0, "dbl_ms": 2.0,
-                "warmup": False, "stop_reason": "time limit", "note": ""})  # fmt: skip
+                "warmup": False, "stop_reason": "time limit", "note": "", "episode_id": "3fa2c0de91b4"})  # fmt: skip
     ok = subprocess.run([*CLI, "label", str(run.path), "0", "success", "--note", "ok"], capture_output=True, text=True)
     assert ok.returncode == 0 and run.episodes()[0]["label"] == "success" and run.episodes()[0]["note"] == "ok"
+    by_id = subprocess.run([*CLI, "label", str(run.path), "3fa2c0de91b4", "failure"], capture_output=True, text=True)
+    assert by_id.returncode == 0, by_id.stderr  # the id the files are named by (episode-<id>.json)
+    assert run.episodes()[0]["label"] == "failure" and by_id.stdout.startswith("episode 0 of")
     missing = subprocess.run([*CLI, "label", str(run.path), "7", "failure"], capture_output=True, text=True)
     assert missing.returncode != 0 and missing.stderr.startswith("error: ") and "no episode 7" in missing.stderr
     not_run = subprocess.run([*CLI, "label", str(tmp_path), "0", "failure"], capture_output=True, text=True)
@@ -102,9 +111,20 @@ def test_bad_input_gives_one_line(args, message):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
-def test_unverified_instruction_needs_confirmation_on_the_real_arm(tmp_path):
+def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tmp_path):
     real = [*CLI, "run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
     proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "unverified" in proc.stderr
-    refused = subprocess.run(real, input="no\n", capture_output=True, text=True, timeout=60)
-    assert refused.returncode != 0 and "not confirmed" in refused.stderr
+    # real.yaml pointed at a mock on loopback, with the sim's cameras and gripper, to reach the question.
+    with MockProcess(MockSettings()) as mock:
+        sim_parts = ["--set", "robot.address=127.0.0.1", "--set", f"robot.dashboard_port={mock.dashboard_port}",
+                     "--set", f"robot.feedback_port={mock.feedback_port}", "--set", f"cameras={SIM_CAMERAS}",
+                     "--set", "gripper.can_interface=virtual", "--set", "gripper.can_channel=nova-uad-gripper",
+                     "--set", "safety.feedback_stale_s=0.2", "--set", "safety.camera_stale_s=2.0"]  # fmt: skip
+        refused = subprocess.run([*real, *sim_parts, "--sleeping-policy"], input="no\n", capture_output=True,
+                                 text=True, timeout=120)  # fmt: skip
+    assert refused.returncode != 0 and "not confirmed" in refused.stderr, refused.stderr
+    out = refused.stdout
+    assert "WARNING: no passed bring-up record" in out and "nova2-lab" in out
+    assert out.index("pre-flight: camera wrist delivering") < out.index("is not verified against")
+    assert "policy loaded" not in out and not list(tmp_path.iterdir())  # nothing loaded, no run written
