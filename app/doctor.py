@@ -291,10 +291,10 @@ def run_checks(cfg: Config, timeout_s: float = 1.0) -> list[Check]:
 
 
 @contextlib.contextmanager
-def _robot(cfg: Config, mock: bool):
-    """The config as given, or pointed at a mock controller started for the check."""
+def robot_under_check(cfg: Config, mock: bool):
+    """(config, None) as given, or (config pointed at a mock controller started for the check, its process)."""
     if not mock:
-        yield cfg
+        yield cfg, None
         return
     from drivers.mock.controller import MockSettings
     from drivers.mock.process import MockProcess
@@ -303,12 +303,12 @@ def _robot(cfg: Config, mock: bool):
     with MockProcess(settings) as m:
         robot = dataclasses.replace(cfg.robot, address="127.0.0.1", dashboard_port=m.dashboard_port,
                                     feedback_port=m.feedback_port, motion_port=m.motion_port or cfg.robot.motion_port)
-        yield dataclasses.replace(cfg, robot=robot)  # fmt: skip
+        yield dataclasses.replace(cfg, robot=robot), m  # fmt: skip
 
 
 def run_doctor(cfg: Config, mock: bool, timeout_s: float, out=print) -> int:
     failed = 0
-    with _robot(cfg, mock) as checked:
+    with robot_under_check(cfg, mock) as (checked, _):
         if mock:
             out(f"mock controller started on 127.0.0.1:{checked.robot.dashboard_port} (dashboard) and "
                 f":{checked.robot.feedback_port} (feedback)")  # fmt: skip

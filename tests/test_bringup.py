@@ -1,0 +1,73 @@
+"""`nova-uad bringup` end to end on the mock, and its steps against the mock's firmware and buttons."""
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from app.bringup import Guide, step_drag_button, step_servoj_t
+from app.config import CONFIG_DIR, load_config
+from drivers.dobot.arm import NovaArm
+from drivers.mock.controller import MockController, MockSettings
+
+
+def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "bringup", "--mock", "--calibration-dir", str(tmp_path)],
+                          capture_output=True, text=True, timeout=180)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    record = yaml.safe_load((tmp_path / "nova2-sim.bringup.yaml").read_text())
+    assert record["passed"] and record["robot_id"] == "nova2-sim"
+    steps = record["steps"]
+    assert steps["identity"]["robot_type"] == 101
+    assert steps["estop"]["seen_pressed"] and steps["estop"]["seen_released"]
+    assert steps["estop"]["safety_state_pressed"] & 1 == 0 and steps["estop"]["safety_state_released"] & 1 == 1
+    assert [m["joint"] for m in steps["joint_moves"]["moves"]] == [1, 2, 3, 4, 5, 6]
+    assert all(abs(m["measured_deg"] - 2.0) < 0.2 for m in steps["joint_moves"]["moves"])
+    assert steps["servoj_t"]["smallest_t_s"] == 0.004  # the sim emulates firmware v4.6
+    assert steps["gripper"]["checked"] and steps["gripper"]["status_frames"] >= 3
+    assert not list(tmp_path.glob(".*"))  # written atomically: no temporary left behind
+
+
+class InProcess:
+    """MockProcess.call's interface over an in-process MockController."""
+
+    def __init__(self, mock):
+        self.mock = mock
+
+    def call(self, method, *args):
+        return getattr(self.mock, method)(*args)
+
+
+@pytest.fixture
+def arm_on_mock(request):
+    firmware = getattr(request, "param", "v4.6")
+    with MockController(MockSettings(firmware=firmware)) as mock:
+        cfg = load_config(CONFIG_DIR / "sim.yaml", [f"robot.firmware={firmware}", "robot.servo_period_s=0.02"])
+        robot = dataclasses.replace(cfg.robot, dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
+                                    motion_port=mock.motion_port or cfg.robot.motion_port)  # fmt: skip
+        cfg = dataclasses.replace(cfg, robot=robot)
+        arm = NovaArm(robot, stale_after_s=0.5)
+        arm.connect()
+        arm.enable()
+        try:
+            yield cfg, arm, mock
+        finally:
+            arm.close()
+
+
+@pytest.mark.parametrize("arm_on_mock", ["v4"], indirect=True)
+def test_smallest_servoj_t_is_the_smallest_the_controller_accepts(arm_on_mock):
+    cfg, arm, mock = arm_on_mock
+    result = step_servoj_t(arm, cfg, Guide(InProcess(mock), say=lambda _: None))
+    assert result["smallest_t_s"] == 0.02  # firmware before 4.6 refuses 0.016 with -60001
+    assert result["tried"]["0.016"].startswith("refused (-60001)") and "0.012" not in result["tried"]
+
+
+@pytest.mark.skipif(not hasattr(MockController, "set_button"), reason="needs the mock's arm buttons")
+def test_drag_button_is_seen_pressed_and_released(arm_on_mock):
+    cfg, arm, mock = arm_on_mock
+    result = step_drag_button(arm, cfg, Guide(InProcess(mock), say=lambda _: None))
+    assert result["checked"] and result["seen_pressed"] and result["seen_released"]
+    assert result["signal"] in ("level", "pulse")
