@@ -8,9 +8,11 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
+from app.control.kinematics import IKError
 from calibration.intrinsics import CalibrationError
 
 MIN_POSES = 5
+MAX_SHIFT_M = np.array([0.05, 0.04, 0.08])  # viewing poses: across the image (x, y) and towards the board (z)
 MIN_ROTATION_SPREAD_RAD = 0.2  # the gripper must turn about more than one axis, or the solution is degenerate
 
 
@@ -67,19 +69,42 @@ def eye_to_hand(base_T_tool: list[pin.SE3], cam_T_board: list[pin.SE3]) -> HandE
     return HandEyeResult("world", base_T_cam, pos, rot, len(base_T_tool))
 
 
-def generate_poses(kinematics, q_center: np.ndarray, box_min, box_max, count: int, seed: int = 0) -> list[np.ndarray]:
-    """Joint configurations near ``q_center`` whose tool lies inside the workspace box, varied in orientation."""
+def viewing_poses(kinematics, q_center: np.ndarray, pivot_in_tool_m, box_min, box_max, count: int,
+                  max_tilt_rad: float = 0.35, max_roll_rad: float = 0.5, seed: int = 0) -> list:  # fmt: skip
+    """Joint configurations that turn the tool about a point fixed in its frame at ``q_center``.
+
+    The pivot is the board's centre for a wrist camera looking at a fixed board (it stays in view
+    while the viewing angle changes), or the tool origin for a board held by the gripper in front
+    of a fixed camera. Tilts about the tool's x and y up to ``max_tilt_rad``, roll about its z up
+    to ``max_roll_rad``, then a shift up to MAX_SHIFT_M so the board also moves across the image and
+    changes size; the tool stays inside the workspace box and the joints inside their limits.
+    """
     rng = np.random.default_rng(seed)
-    poses, attempts = [], 0
+    centre = kinematics.fk(q_center)
+    to_pivot = pin.SE3(np.eye(3), np.asarray(pivot_in_tool_m, dtype=float))
     lo, hi = np.asarray(box_min), np.asarray(box_max)
-    while len(poses) < count and attempts < 2000:
+    poses, attempts = [], 0
+    while len(poses) < count and attempts < 20 * count:
         attempts += 1
-        q = q_center + rng.uniform(-1, 1, 6) * np.array([0.35, 0.25, 0.25, 0.4, 0.4, 0.5])
-        if np.any(q < kinematics.lower) or np.any(q > kinematics.upper):
+        tilt = np.array([*rng.uniform(-max_tilt_rad, max_tilt_rad, 2), rng.uniform(-max_roll_rad, max_roll_rad)])
+        shift = pin.SE3(np.eye(3), rng.uniform(-1, 1, 3) * MAX_SHIFT_M)
+        target = centre * to_pivot * pin.SE3(pin.exp3(tilt), np.zeros(3)) * to_pivot.inverse() * shift
+        if not (np.all(target.translation >= lo) and np.all(target.translation <= hi)):
             continue
-        p = kinematics.fk(q).translation
-        if np.all(p >= lo) and np.all(p <= hi):
-            poses.append(q)
+        try:
+            poses.append(kinematics.ik(target, q_center))
+        except IKError:
+            continue
     if len(poses) < count:
-        raise CalibrationError(f"found only {len(poses)} poses inside the workspace box; widen it or move home")
-    return poses
+        raise CalibrationError(f"found only {len(poses)} viewing poses inside the workspace box; widen it or move home")
+    return _nearest_first(q_center, poses)
+
+
+def _nearest_first(start: np.ndarray, poses: list) -> list:
+    """The poses in a greedy nearest-neighbour order from ``start``: short moves between views."""
+    left, ordered, here = list(poses), [], np.asarray(start)
+    while left:
+        nearest = min(range(len(left)), key=lambda i: float(np.max(np.abs(left[i] - here))))
+        here = left.pop(nearest)
+        ordered.append(here)
+    return ordered

@@ -72,6 +72,21 @@ def calibrate_intrinsics(board: Board, frames: list[np.ndarray], min_views: int 
     return IntrinsicsResult(k, dist.reshape(-1)[:5], float(rms), per_view, width, height, len(views), rejected)
 
 
+def scale_camera_matrix(k: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
+    """The same camera's matrix for its image resized from ``from_size`` to ``to_size`` (width, height).
+
+    Pixel centres sit at integer coordinates (OpenCV's convention), so a centre c maps to
+    (c + 0.5) * scale - 0.5. Distortion acts on normalised coordinates and does not change.
+    """
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    out = np.array(k, dtype=float)
+    out[0, :2] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
 def _calibrate(board: Board, views: list[np.ndarray], size: tuple[int, int]):
     obj = [board.object_points().astype(np.float32)] * len(views)
     img = [v.astype(np.float32).reshape(-1, 1, 2) for v in views]

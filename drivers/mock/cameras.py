@@ -2,6 +2,9 @@
 
 The front view projects the arm's joint chain (from the kinematics) onto the base x-z plane;
 the wrist view draws a table grid seen from the tool frame, so both change when the arm moves.
+With ``calibration_board`` set they render the calibration scene (drivers/mock/scene.py) instead.
+``find_cameras`` lists the mock's cameras as `nova-uad calibrate cameras --mock` shows them: each
+is the source ``synthetic`` and renders the view of the role it is bound to.
 """
 
 from __future__ import annotations
@@ -16,12 +19,16 @@ import pinocchio as pin
 from lerobot.cameras.camera import Camera
 from lerobot.cameras.configs import CameraConfig
 
+MOCK_CAMERAS = 2  # what the sim config uses: front and wrist
+
 
 @CameraConfig.register_subclass("nova_uad_synthetic")
 @dataclass
 class SyntheticCameraConfig(CameraConfig):
     view: str = "front"  # front | wrist
-    calibration_board: bool = False  # render the mock scene's checkerboard with its known camera model
+    # "" (or False): the arm scene; "mounted" (or True): the checkerboard fixed on the table for the wrist view,
+    # held by the gripper for the front view; "waved": a hand waves it in front of the camera.
+    calibration_board: str | bool = ""
 
 
 class SyntheticCamera(Camera):
@@ -41,7 +48,8 @@ class SyntheticCamera(Camera):
 
     @staticmethod
     def find_cameras() -> list[dict]:
-        return []
+        return [{"id": "synthetic", "name": f"nova-uad mock camera {i}", "type": "synthetic"}
+                for i in range(MOCK_CAMERAS)]  # fmt: skip
 
     def connect(self, warmup: bool = True) -> None:
         self._connected = True
@@ -54,7 +62,8 @@ class SyntheticCamera(Camera):
         if self.config.calibration_board:
             from drivers.mock.scene import render_board_view
 
-            return render_board_view(self.config.view, q, self.kinematics, self.width or 224, self.height or 224)
+            scene = "waved" if self.config.calibration_board == "waved" else "mounted"
+            return render_board_view(self.config.view, scene, q, self.kinematics, self.width or 224, self.height or 224)
         return self.render_front(q) if self.config.view == "front" else self.render_wrist(q)
 
     def async_read(self, timeout_ms: float = 200) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 from app.config import CONFIG_DIR, ConfigError, load_config
 from app.control.kinematics import Nova2Kinematics
 from calibration.board import Board, board_pose, detect, render
-from calibration.handeye import eye_in_hand, eye_to_hand, generate_poses
+from calibration.handeye import eye_in_hand, eye_to_hand, viewing_poses
 from calibration.intrinsics import CalibrationError, calibrate_intrinsics
 from calibration.overlay import write_overlay
 from calibration.tcp import pivot, workspace_box
@@ -76,8 +76,7 @@ def test_eye_in_hand_recovers_the_wrist_camera_mount():
     tool_T_cam = view(0.05, -0.03, 0.02, 0.0, 0.06, 0.04)  # ground truth
     base_T_tool_home = kin.fk(HOME)
     base_T_board = base_T_tool_home * tool_T_cam * view(0, 0, 0, -0.1, -0.06, 0.5)  # 0.5 m in front of the camera
-    poses = generate_poses(kin, HOME, [-0.7, -0.7, 0.0], [0.7, 0.7, 1.0], 40, seed=1)
-    poses = [q for q in poses if np.linalg.norm(pin.log6(kin.fk(q).actInv(base_T_tool_home)).vector) < 0.5][:15]
+    poses = viewing_poses(kin, HOME, [0.0, 0.0, 0.54], [-0.7, -0.7, 0.0], [0.7, 0.7, 1.0], 15, seed=1)
     tools, boards = camera_views(kin, poses, tool_T_cam=tool_T_cam, base_T_board=base_T_board)
     result = eye_in_hand(tools, boards)
     err = pin.log6(result.transform.actInv(tool_T_cam)).vector
@@ -92,7 +91,7 @@ def test_eye_to_hand_recovers_the_front_camera_pose():
     camera_target = base_T_tool_home * tool_T_board
     look = pin.SE3(pin.exp3(np.array([np.pi, 0, 0])), np.zeros(3))
     base_T_cam = camera_target * pin.SE3(np.eye(3), np.array([0.1, 0.06, 0.6])) * look  # ground truth
-    poses = generate_poses(kin, HOME, [-0.7, -0.7, 0.0], [0.7, 0.7, 1.0], 60, seed=2)
+    poses = viewing_poses(kin, HOME, [0.0, 0.0, 0.0], [-0.7, -0.7, 0.0], [0.7, 0.7, 1.0], 20, seed=2)
     tools, boards = camera_views(kin, poses, base_T_cam=base_T_cam, tool_T_board=tool_T_board)
     result = eye_to_hand(tools[:15], boards[:15])
     err = pin.log6(result.transform.actInv(base_T_cam)).vector
@@ -157,3 +156,22 @@ def test_bad_calibration_files_are_refused_with_the_key_named(tmp_path, body, ke
     with pytest.raises(ConfigError) as exc:
         load_config(CONFIG_DIR / "sim.yaml", calibration_dir=tmp_path)
     assert key in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_the_app_recovers_the_camera_from_the_mocks_independent_rendering():
+    from drivers.mock import scene
+
+    k = scene.camera_matrix(W, H)
+    frames = [scene.render_board(k, pose, W, H) for pose in scene.WAVED_POSES[:14]]
+    result = calibrate_intrinsics(Board(*scene.BOARD_INNER_CORNERS, scene.BOARD_SQUARE_M), frames)
+    assert np.allclose(result.camera_matrix, k, atol=1.0) and result.rms_px < 0.2  # 1 px
+    assert result.used == 14  # the waved poses differ enough: no duplicates
+
+
+def test_scaling_intrinsics_to_another_image_size_matches_the_resized_camera():
+    from calibration.intrinsics import scale_camera_matrix
+    from drivers.mock import scene
+
+    scaled = scale_camera_matrix(scene.camera_matrix(640, 480), (640, 480), (224, 224))
+    assert np.allclose(scaled, scene.camera_matrix(224, 224))
+    assert np.allclose(scale_camera_matrix(scaled, (224, 224), (640, 480)), scene.camera_matrix(640, 480))
