@@ -189,20 +189,19 @@ def step_drag_button(arm, cfg: Config, guide: Guide) -> dict:
 
 def step_joint_moves(arm, cfg: Config, guide: Guide) -> dict:
     from app.control.kinematics import Nova2Kinematics
-    from app.control.motion import move_to_joints
     from app.control.safety import SafetyViolation
+    from app.setup_moves import move_paced
 
     r = cfg.robot
     kinematics = Nova2Kinematics(r.tool_offset, r.joint_limits_rad)
 
-    def send(q):
-        arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
-
     def move(goal):
         try:
-            move_to_joints(cfg, arm.state().q_rad, goal, send, kinematics, speed_fraction=BRINGUP_SPEED_FRACTION)
-        except SafetyViolation as exc:
-            raise StepFailed(f"move refused: {exc}") from None
+            move_paced(cfg, arm, kinematics, goal, BRINGUP_SPEED_FRACTION)
+        except (SafetyViolation, RuntimeError, ConnectionError) as exc:  # also a refused ServoJ or a lagging queue
+            with contextlib.suppress(Exception):
+                arm.stop()
+            raise StepFailed(f"move stopped: {exc}") from None
         time.sleep(SETTLE_S)
 
     moves = []
