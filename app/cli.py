@@ -68,8 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config_args(doc)
     doc.add_argument("--mock", action="store_true", help="start the mock controller for the check (sim configs)")
-    doc.add_argument("--timeout-s", type=bounded(float, 0, 60, lo_open=True), default=1.0,
-                     help="connect and reply timeout per robot port (default 1 s)")
+    doc.add_argument(
+        "--timeout-s",
+        type=bounded(float, 0, 60, lo_open=True),
+        default=1.0,
+        help="connect and reply timeout per robot port (default 1 s)",
+    )
 
     tiny = sub.add_parser(
         "make-tiny-policy",
@@ -102,12 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
         )
         b.add_argument("--json", action="store_true", help="print one JSON object")
         if name == "inference":
-            b.add_argument("--repeats", type=bounded(int, 1, 10000), default=20,
-                           help="timed chunks per mode (default 20)")
+            b.add_argument(
+                "--repeats", type=bounded(int, 1, 10000), default=20, help="timed chunks per mode (default 20)"
+            )
             b.add_argument("--num-urgent", type=bounded(int, 1, 49), default=4, help="U for the UAD row (default 4)")
         else:
-            b.add_argument("--seeds", type=bounded(int, 1, 100), default=3,
-                           help="observations and noises averaged (default 3)")
+            b.add_argument(
+                "--seeds", type=bounded(int, 1, 100), default=3, help="observations and noises averaged (default 3)"
+            )
     control = bench_sub.add_parser(
         "control",
         help="IK, Ruckig update and a full control tick (action -> IK -> limits -> Ruckig -> command): median, p99",
@@ -135,8 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
         "driver", help="feedback period p50/p99/max, packet parse time, ServoJ round trip (mock on loopback)"
     )
     driver.add_argument("--seconds", type=SECONDS, default=5.0, help="feedback timed for this long (default 5)")
-    driver.add_argument("--round-trips", type=bounded(int, 1, 10**6), default=500,
-                        help="ServoJ round trips timed (default 500)")
+    driver.add_argument(
+        "--round-trips", type=bounded(int, 1, 10**6), default=500, help="ServoJ round trips timed (default 500)"
+    )
     driver.add_argument("--json", action="store_true", help="print one JSON object")
 
     ep = sub.add_parser(
@@ -174,8 +181,11 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     run.add_argument("--task", help="task name (nova-uad tasks lists them)")
-    run.add_argument("--episodes", type=bounded(int, 1, 10000),
-                     help="finished episodes wanted in all (default 20; with --resume the run's); discards don't count")
+    run.add_argument(
+        "--episodes",
+        type=bounded(int, 1, 10000),
+        help="finished episodes wanted in all (default 20; with --resume the run's); discards don't count",
+    )
     run.add_argument("--mode", choices=("uad", "vanilla", "n1", "rtc"), help="override uad.mode")
     _add_config_args(run)
     run.add_argument("--runs-dir", help="folder runs are written under (default: logging.run_dir, runs/)")

@@ -301,8 +301,13 @@ def robot_under_check(cfg: Config, mock: bool):
 
     settings = MockSettings(firmware=cfg.robot.firmware, initial_joints_rad=tuple(cfg.robot.home_joints_rad))
     with MockProcess(settings) as m:
-        robot = dataclasses.replace(cfg.robot, address="127.0.0.1", dashboard_port=m.dashboard_port,
-                                    feedback_port=m.feedback_port, motion_port=m.motion_port or cfg.robot.motion_port)
+        robot = dataclasses.replace(
+            cfg.robot,
+            address="127.0.0.1",
+            dashboard_port=m.dashboard_port,
+            feedback_port=m.feedback_port,
+            motion_port=m.motion_port or cfg.robot.motion_port,
+        )
         yield dataclasses.replace(cfg, robot=robot), m  # fmt: skip
 
 

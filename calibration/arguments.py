@@ -22,8 +22,12 @@ def add_arguments(sub) -> None:
         if camera:
             p.add_argument("--camera", required=True, help="camera name from the config (front, wrist)")
             p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
-            p.add_argument("--square-m", type=bounded(float, 0, 0.2, lo_open=True), default=0.025,
-                           help="square size in m (default 0.025)")
+            p.add_argument(
+                "--square-m",
+                type=bounded(float, 0, 0.2, lo_open=True),
+                default=0.025,
+                help="square size in m (default 0.025)",
+            )
 
     cams = which.add_parser(
         "cameras", help="list the colour cameras (V4L2, or the mock's), write a contact sheet, bind roles to them"
@@ -42,20 +46,33 @@ def add_arguments(sub) -> None:
     intr.add_argument("--seconds", type=SECONDS, default=60.0, help="give up collecting after this long (default 60)")
     intr.add_argument("--move-arm", action="store_true", help="move the arm through poses (board on the gripper or "
                       "wrist camera over a fixed board) instead of waving the board by hand")  # fmt: skip
-    intr.add_argument("--max-rms-px", type=bounded(float, 0, 10, lo_open=True), default=1.0,
-                      help="refuse to save above this RMS (default 1 px)")
+    intr.add_argument(
+        "--max-rms-px",
+        type=bounded(float, 0, 10, lo_open=True),
+        default=1.0,
+        help="refuse to save above this RMS (default 1 px)",
+    )
 
     he = which.add_parser("hand-eye", help="wrist: camera on the tool (eye-in-hand); front: fixed camera (eye-to-hand)")
     common(he, camera=True)
     he.add_argument("--poses", type=bounded(int, 5, 100), default=12, help="views to collect (default 12)")
     he.add_argument("--drag", action="store_true", help="hand-guide the arm to each pose instead of moving it")
-    he.add_argument("--max-residual-m", type=bounded(float, 0, 0.05, lo_open=True), default=0.005,
-                    help="refuse to save above this (default 5 mm)")
+    he.add_argument(
+        "--max-residual-m",
+        type=bounded(float, 0, 0.05, lo_open=True),
+        default=0.005,
+        help="refuse to save above this (default 5 mm)",
+    )
 
     tcp = which.add_parser("tcp", help="tool offset from the gripper's spec (--offset) or a 4-point pivot (--pivot)")
     common(tcp)
-    tcp.add_argument("--offset", type=bounded(float), nargs="+", metavar="V",
-                     help="X Y Z [RX RY RZ] in m and rad (axis-angle); the tip within 0.5 m of the flange")
+    tcp.add_argument(
+        "--offset",
+        type=bounded(float),
+        nargs="+",
+        metavar="V",
+        help="X Y Z [RX RY RZ] in m and rad (axis-angle); the tip within 0.5 m of the flange",
+    )
     tcp.add_argument("--pivot", action="store_true", help="touch one point from 4+ orientations in drag mode")
 
     home = which.add_parser("home", help="record the arm's current joints as the robot's home pose (asks first)")
@@ -64,5 +81,6 @@ def add_arguments(sub) -> None:
     ws = which.add_parser("workspace", help="hand-guide the tool to the corners of the safe box (drag mode); "
                           "refused unless the box holds the home pose")  # fmt: skip
     common(ws)
-    ws.add_argument("--margin-m", type=bounded(float, 0, 0.2), default=0.02,
-                    help="shrink the box by this much (default 2 cm)")
+    ws.add_argument(
+        "--margin-m", type=bounded(float, 0, 0.2), default=0.02, help="shrink the box by this much (default 2 cm)"
+    )

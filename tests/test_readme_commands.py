@@ -92,8 +92,13 @@ def test_readme_doctor_bringup_and_calibration_commands_run_on_the_mock_as_print
     assert np.allclose(cfg.robot.home_joints_rad, HOME, atol=1e-6)
 
     # The calibrated robot runs: bound cameras open, and the box holds the home pose.
-    episode = subprocess.run([sys.executable, "-m", "app.cli", "episode", "--mock", "--seconds", "3",
-                              "--sleeping-policy"], cwd=repo_copy, capture_output=True, text=True, timeout=300)
+    episode = subprocess.run(
+        [sys.executable, "-m", "app.cli", "episode", "--mock", "--seconds", "3", "--sleeping-policy"],
+        cwd=repo_copy,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert episode.returncode == 0, episode.stdout + episode.stderr
     assert "stop: time limit (at rest)" in episode.stdout
     assert not list(Path(repo_copy).glob("*.png"))  # nothing written into the current directory

@@ -56,8 +56,12 @@ def test_home_is_printed_and_confirmed_and_the_workspace_must_hold_it(tmp_path):
     assert home.returncode == 0, home.stderr
     assert np.allclose(loaded(tmp_path).robot.home_joints_rad, HOME, atol=1e-6)
     # Before, this box was written although it leaves the home pose out: the next episode faulted at once.
-    outside = calibrate(tmp_path, "workspace", "--mock", stdin=corners_script(HOME + [0.5, 0.3, 0.4, 0, 0, 0],
-                                                                           HOME + [-0.5, -0.1, -0.5, 0, 0, 0]))
+    outside = calibrate(
+        tmp_path,
+        "workspace",
+        "--mock",
+        stdin=corners_script(HOME + [0.5, 0.3, 0.4, 0, 0, 0], HOME + [-0.5, -0.1, -0.5, 0, 0, 0]),
+    )
     assert outside.returncode != 0 and "does not contain the tool at the home pose" in outside.stderr
     a = HOME + [0.5, -0.3, 0.5, 0, 0, 0]
     b = HOME + [-0.5, 0.4, -0.5, 0, 0, 0]

@@ -81,7 +81,19 @@ def test_tasks_lists_the_good_files_and_names_each_broken_one_with_line_and_colu
     assert proc.stdout.startswith("button ") and "press the button" in proc.stdout
     errors = proc.stderr.strip().splitlines()
     assert errors[0] == f"error: {tmp_path / 'colour.yaml'}:7:1: colour: unknown key; allowed: " + ", ".join(
-        sorted(["instruction", "instruction_verified", "time_limit_s", "home_joints_rad", "reset", "success",
-                "checkpoint_dir", "tokenizer_dir", "overrides", "description"])  # fmt: skip
+        sorted(
+            [
+                "instruction",
+                "instruction_verified",
+                "time_limit_s",
+                "home_joints_rad",
+                "reset",
+                "success",
+                "checkpoint_dir",
+                "tokenizer_dir",
+                "overrides",
+                "description",
+            ]
+        )  # fmt: skip
     )
     assert re.match(rf"error: {re.escape(str(tmp_path / 'syntax.yaml'))}:2:\d+: YAML syntax error", errors[1])

@@ -18,8 +18,10 @@ CLI = [sys.executable, "-m", "app.cli"]
 BASE = [*CLI, "run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
 
 
-SIM_CAMERAS = ("[{name: front, source: synthetic, width: 224, height: 224, fps: 30}, "
-               "{name: wrist, source: synthetic, width: 224, height: 224, fps: 30}]")
+SIM_CAMERAS = (
+    "[{name: front, source: synthetic, width: 224, height: 224, fps: 30}, "
+    "{name: wrist, source: synthetic, width: 224, height: 224, fps: 30}]"
+)
 
 
 def last_line(text):
