@@ -72,8 +72,10 @@ def check_checkpoint(policy: PolicyConfig) -> Check:
         return Check("checkpoint", True, f"served by {policy.remote} (run doctor on that host for its checkpoint)")
     ckpt = resolve(policy.checkpoint_dir)
     if not ckpt.is_dir():
-        return Check("checkpoint", False, f"{ckpt}: no such directory (policy.checkpoint_dir; for the simulation "
-                     "model run `nova-uad make-tiny-policy models/tiny-pi05`)")  # fmt: skip
+        hint = ""
+        if not Path(policy.checkpoint_dir).is_absolute():  # a repo-local path: most likely the sim's tiny model
+            hint = "; for the simulation model run `nova-uad make-tiny-policy models/tiny-pi05`"
+        return Check("checkpoint", False, f"{ckpt}: no such directory (policy.checkpoint_dir{hint})")
     missing = [name for name in REQUIRED_FILES if not (ckpt / name).is_file()]
     if missing:
         return Check("checkpoint", False, f"{ckpt}: missing {', '.join(missing)}")

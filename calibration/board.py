@@ -1,4 +1,4 @@
-"""Checkerboard geometry, detection, and rendering with a known camera model (for the mock and tests)."""
+"""Checkerboard geometry, detection, and rendering with a known camera model (for the tests; the mock has its own)."""
 
 from __future__ import annotations
 

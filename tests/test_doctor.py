@@ -77,7 +77,7 @@ def test_real_config_names_every_missing_piece_and_the_closed_robot_quickly(clos
                       "--set", f"robot.feedback_port={closed_port}", "--timeout-s", "0.5")  # fmt: skip
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     out = proc.stdout
-    assert "FAIL  checkpoint: /opt/nova-uad/checkpoints/pi05-nova2: no such directory" in out
+    assert "FAIL  checkpoint: /opt/nova-uad/checkpoints/pi05-nova2: no such directory (policy.checkpoint_dir)" in out
     assert "FAIL  tokenizer: /opt/nova-uad/tokenizers/paligemma" in out
     assert "FAIL  CAN interface: python-can socketcan channel can0 does not open" in out
     assert "FAIL  camera front: /dev/v4l/by-id/usb-Intel_R__RealSense_TM__Depth_Camera_455_SERIAL" in out
