@@ -326,21 +326,20 @@ def run_bringup(cfg: Config, args, say=print) -> int:
                 guide.confirm(f"\nstep {number}/{len(STEPS)}: {text}")
                 try:
                     record["steps"][name] = {"passed": True, **step(arm, run_cfg, guide)}
-                except StepFailed as exc:
-                    say(f"  FAILED: {exc}")
+                except StepFailed as exc:  # later steps rely on this one (no motion before the E-stop is seen)
+                    say(f"  FAILED: {exc}; the remaining steps are not run")
                     record["steps"][name] = {"passed": False, "why": str(exc)}
-                    with contextlib.suppress(Exception):
-                        _ready(arm, run_cfg)  # the next steps start from an enabled arm again
+                    break
         finally:
             with contextlib.suppress(Exception):
                 arm.stop()
             arm.close()
-    record["passed"] = all(s["passed"] for s in record["steps"].values())
-    path = bringup_record_path(cfg.robot.id, getattr(args, "calibration_dir", None))
+    record["passed"] = len(record["steps"]) == len(STEPS) and all(s["passed"] for s in record["steps"].values())
+    path = bringup_record_path(cfg.robot.id, args.calibration_dir)
     _write(path, record)
     failed = [name for name, s in record["steps"].items() if not s["passed"]]
-    say(f"\nbring-up {'passed' if not failed else 'FAILED at ' + ', '.join(failed)}; wrote {path}")
-    return 0 if not failed else 1
+    say(f"\nbring-up {'passed' if record['passed'] else 'FAILED at ' + ', '.join(failed)}; wrote {path}")
+    return 0 if record["passed"] else 1
 
 
 def _write(path: Path, record: dict) -> None:

@@ -47,7 +47,7 @@ SETTLE_S = 0.3
 MOCK_CAMERA_SIZE = (640, 480)  # the mock sensor's size (as the real cameras'); the sim's 224 px is too coarse
 MOCK_CAMERA_FPS = 10  # enough for still views; rendering at 30 fps would take the CPU the mock's servo model needs
 MAX_TOOL_OFFSET_M = 0.5  # a Nova 2 tool is well under this; beyond it, a unit mistake (mm for m)
-MAX_TOOL_ROTATION_RAD = 3.1415926535897931
+MAX_TOOL_ROTATION_RAD = np.pi  # an axis-angle beyond pi is the same rotation the other way: a mistake
 
 
 def _capture_size(args, cfg: Config, camera: str) -> tuple[int, int]:

@@ -7,7 +7,7 @@ import sys
 import pytest
 import yaml
 
-from app.bringup import Guide, step_drag_button, step_servoj_t
+from app.bringup import Guide, StepFailed, step_drag_button, step_estop, step_servoj_t
 from app.config import CONFIG_DIR, load_config
 from drivers.dobot.arm import NovaArm
 from drivers.mock.controller import MockController, MockSettings
@@ -71,3 +71,18 @@ def test_drag_button_is_seen_pressed_and_released(arm_on_mock):
     result = step_drag_button(arm, cfg, Guide(InProcess(mock), say=lambda _: None))
     assert result["checked"] and result["seen_pressed"] and result["seen_released"]
     assert result["signal"] in ("level", "pulse")
+
+
+class NoHands:
+    """An operator who never presses anything."""
+
+    def call(self, method, *args):
+        return None
+
+
+def test_an_estop_press_the_app_does_not_see_fails_the_step(arm_on_mock):
+    cfg, arm, mock = arm_on_mock
+    guide = Guide(NoHands(), say=lambda _: None)
+    guide.timeout_s = 0.5
+    with pytest.raises(StepFailed, match="did not see the E-stop pressed"):
+        step_estop(arm, cfg, guide)

@@ -32,6 +32,7 @@ from tasks import Task, get_task
 
 MIN_FREE_DISK_BYTES = 2 * 1024**3
 END_KEY = "e"
+DEFAULT_EPISODES = 20  # a new run's --episodes; a resumed run keeps its own
 PIPED_PROGRESS_PERIOD_S = 5.0  # without a terminal: one progress line this often instead of a live status line
 
 
@@ -198,7 +199,7 @@ def run_task_command(args) -> int:
             overrides.append(f"uad.mode={args.mode}")
         cfg = load_config(args.config, overrides)
         mock = args.mock
-        target = args.episodes if args.episodes is not None else 20
+        target = args.episodes if args.episodes is not None else DEFAULT_EPISODES
         run = None
     time_limit = args.time_limit_s or task.time_limit_s
     operator = Operator(interactive=not args.non_interactive)

@@ -34,8 +34,8 @@ def test_standalone_mock_serves_doctor_and_stops_on_ctrl_c():
             text=True,
             timeout=60,
         )
-        assert f"PASS  robot dashboard: 127.0.0.1:{dash} answers" in doctor.stdout
-        assert f"PASS  robot feedback: 127.0.0.1:{fb} answers" in doctor.stdout
+        assert f"PASS  robot dashboard: 127.0.0.1:{dash} answers RobotMode()" in doctor.stdout
+        assert f"PASS  robot feedback: 127.0.0.1:{fb}: valid packet, robot type 101" in doctor.stdout
     finally:
         mock.send_signal(signal.SIGINT)
         out, _ = mock.communicate(timeout=10)
