@@ -207,7 +207,8 @@ def cmd_cameras(args, cfg: Config) -> int:
         print(f"[{i}] {source}  ({description})")
         frame = _grab(args, cfg, cfg.cameras[i].name if i < len(cfg.cameras) else "", source)
         tile = cv2.resize(frame, (320, 240)) if frame is not None else np.zeros((240, 320, 3), np.uint8)
-        cv2.putText(tile, f"[{i}] {description[:28]}", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 0), 2)
+        label = description.split(",")[0].split(":")[0][:28]  # the camera, without the explanation
+        cv2.putText(tile, f"[{i}] {label}", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 0), 2)
         tiles.append(tile)
     if tiles:
         sheet = Path(args.sheet) if args.sheet else _calibration_dir(args) / f"{cfg.robot.id}-cameras.png"
