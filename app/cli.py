@@ -33,6 +33,26 @@ def _add_config_args(p: argparse.ArgumentParser, positional: bool = False) -> No
     )
 
 
+# Commands that move the arm: SIGTERM and SIGHUP end them with a controlled stop and keep the record.
+MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup")
+STOP_SEMANTICS = """stopping:
+  Ctrl-C          ends the episode (or move) with a controlled stop: the arm brakes within its limits,
+                  then Stop(); `run` then asks whether to go on (with --non-interactive it ends the run)
+  Ctrl-C again    while the arm brakes: Stop() at once
+  SIGTERM/SIGHUP  (systemd stop, a closed SSH session) end the run with a controlled stop, keep the
+                  episode record and ask nothing; exit code 128 + the signal number
+  If this process dies (even SIGKILL), the controller process brakes the arm and sends Stop() itself."""
+
+
+class _KeepLinesFormatter(argparse.HelpFormatter):
+    """Wraps a one-line description as usual but keeps the lines of a text that has them (the epilog)."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" not in text:
+            return super()._fill_text(text, width, indent)
+        return "\n".join(indent + line for line in text.splitlines())
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nova-uad",
@@ -270,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     add_arguments(mock)
+    for name in MOVING_COMMANDS:
+        sub.choices[name].epilog = STOP_SEMANTICS
+        sub.choices[name].formatter_class = _KeepLinesFormatter
     return parser
 
 
@@ -455,8 +478,6 @@ COMMANDS = {
 }
 
 
-# Commands that move the arm: SIGTERM and SIGHUP end them with a controlled stop and keep the record.
-MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,7 @@ import numpy as np
 
 from app.config import DEFAULT_CONFIG, REPO_ROOT, Config, dump_yaml, load_config
 from app.control.safety import SafetyViolation
-from app.errors import UserError
+from app.errors import StopSignal, UserError
 from app.logging.records import RunDir, checkpoint_identity, code_version
 from drivers.dobot.protocol import DobotError
 from tasks import Task, get_task
@@ -219,7 +219,7 @@ def run_task_command(args) -> int:
     with world:
         run_cfg = world.config() if mock else cfg
         hw = connect_hardware(run_cfg, SimWorld.synthetic_factory if mock else None)
-        engine = None
+        engine = signalled = None
         try:
             preflight(run_cfg, hw, base, say)
             if confirm_instruction:
@@ -243,6 +243,9 @@ def run_task_command(args) -> int:
             _episodes(run, run_cfg, task, engine, hw, parameters, target, time_limit, operator)
         except KeyboardInterrupt:
             say("\nstopped by the operator")
+        except StopSignal as exc:
+            say(f"\nstopped: {exc.name} received (the arm was brought to a controlled stop)")
+            signalled = exc
         finally:
             if engine is not None:
                 engine.close()
@@ -251,7 +254,7 @@ def run_task_command(args) -> int:
     say(f"{len(finished)} of {target} episodes finished")
     if run is not None:
         say(f"run directory: {run.path}")
-    return 0
+    return 128 + signalled.signum if signalled is not None else 0
 
 
 def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, target, time_limit, operator) -> None:
@@ -280,15 +283,28 @@ def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, targ
                                 f"({END_KEY} + Enter or Ctrl-C ends it){warn}")  # fmt: skip
 
         say(f"running for up to {time_limit:.0f} s (type {END_KEY} + Enter or press Ctrl-C to end it)")
-        result = runner.run(time_limit, on_status=status)
+        try:
+            result = runner.run(time_limit, on_status=status)
+        except StopSignal as exc:  # SIGTERM / SIGHUP: the arm has stopped; keep the record, ask nothing
+            operator.status("")
+            run.append(_episode_record(task, index, exc.result, None, ""))
+            raise
         operator.status("")
+        # Recorded now, unlabelled, so that Ctrl-C or end of input at the label prompt loses nothing.
+        run.append(_episode_record(task, index, result, None, ""))
         say(f"episode {index}: {result.chunks} chunks, AAL {result.aal_ms:.1f} ms, DBL {result.dbl_ms:.1f} ms; "
             f"stop: {result.stop_reason}")  # fmt: skip
         if result.faulted:
             say(f"WARNING: the episode ended on a fault: {result.stop_reason}")
+        ctrl_c = result.stop_reason.startswith("operator stop (Ctrl-C)")
+        if ctrl_c and not operator.interactive:
+            raise KeyboardInterrupt  # the first Ctrl-C ends the episode, and without an operator the run
         say(f"success criterion: {task.success}")
         label, note = operator.label()
-        run.append(_episode_record(task, index, result, label, note))
+        if label is not None:
+            run.set_label(index, label, note)
+        if ctrl_c and operator.ask("the episode was ended with Ctrl-C; go on with the next one? [y/N] ").lower() != "y":
+            raise KeyboardInterrupt
         if result.faulted and not result.stopped_at_rest:
             raise UserError(f"episode {index} ended on a fault the arm could not be stopped from cleanly: "
                             f"{result.stop_reason}; check the robot, then --resume {run.path}")  # fmt: skip

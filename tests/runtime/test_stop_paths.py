@@ -1,0 +1,209 @@
+"""Stop paths judged on the wire (issue: every stop path controlled): what the mock received is the truth."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.config import CONFIG_DIR
+from app.control.streamer import ServoStreamer
+from drivers.dobot import protocol as p
+from drivers.dobot.arm import NovaArm
+from drivers.dobot.dashboard import ReplyTimeoutError
+from drivers.mock.controller import MockController, MockSettings
+from drivers.mock.process import MockProcess
+from tests.drivers.conftest import robot_cfg
+from tests.runtime.test_episode_e2e import assert_stopped, run_episode, sim_cfg
+
+NOVA_UAD = str(Path(sys.executable).parent / "nova-uad")
+RERUN = str(Path(sys.executable).parent / "rerun")
+HOME = np.array([0.0, 0.0, -np.pi / 2, 0.0, np.pi / 2, 0.0])
+
+
+@pytest.fixture
+def controller():
+    with MockController(MockSettings()) as m:
+        yield m
+
+
+# ---------------------------------------------------------------- replies matched to their command
+
+
+def test_an_unsolicited_or_duplicated_reply_does_not_shift_later_replies(controller):
+    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
+    arm.connect()
+    try:
+        controller.send_unsolicited_reply("0,{},GetErrorID();")
+        time.sleep(0.05)
+        assert arm.robot_mode() == p.MODE_DISABLED  # not the GetErrorID line
+        controller.duplicate_replies(1)
+        assert arm.robot_mode() == p.MODE_DISABLED
+        assert np.allclose(arm.get_angle(), HOME, atol=1e-4)  # not the duplicated RobotMode reply
+        assert arm.dashboard.skipped_replies == 2
+    finally:
+        arm.close()
+
+
+# ---------------------------------------------------------------- a slow controller
+
+
+def test_a_slow_servoj_reply_is_a_fault_within_its_deadline_and_stop_still_arrives(controller):
+    arm = NovaArm(robot_cfg(controller, servoj_reply_timeout_s=0.032), stale_after_s=0.3)
+    arm.connect()
+    try:
+        arm.enable()
+        controller.delay_replies(0.3)
+        start = time.monotonic()
+        with pytest.raises(ReplyTimeoutError):
+            arm.servo_j(HOME, 0.008, 50, 500)
+        assert time.monotonic() - start < 0.2  # a few servo periods, not the 1 s dashboard timeout
+        controller.delay_replies(0.0)
+        before = time.monotonic_ns()
+        arm.stop_reconnecting()  # the timed-out link was closed: reconnect once to deliver Stop()
+        assert len(controller.arrivals("stop", before)) == 1
+    finally:
+        arm.close()
+
+
+@pytest.mark.parametrize("delay_s", [0.4, 2.0])
+def test_slow_replies_during_an_episode_end_in_a_delivered_stop(tmp_path, delay_s):
+    cfg = sim_cfg(**{"robot.servoj_reply_timeout_s": 0.1})
+    result, snapshot = run_episode(tmp_path, cfg, seconds=8.0,
+                                   fault=lambda w, hw, r: w.mock.call("delay_replies", delay_s))  # fmt: skip
+    assert result.faulted and "ReplyTimeoutError" in result.stop_reason, result.stop_reason
+    assert "Stop() not delivered" not in result.stop_reason
+    assert "Stop()" in snapshot["commands"] and result.duration_s < 7.0
+
+
+# ---------------------------------------------------------------- what the controller says
+
+
+CONTROLLER_FAULTS = {
+    "protective stop": (lambda w, hw, r: w.mock.call("set_protective_stop", True), "protective stop"),
+    "drag button": (lambda w, hw, r: w.mock.call("set_button", "drag", True), "BACKDRIVE"),
+    "tracking error": (lambda w, hw, r: w.mock.call("set_joints", list(HOME + 0.3)), "tracking error"),
+    "enabled, not running": (lambda w, hw, r: w.mock.call("set_not_running", True), "queue"),
+}
+
+
+@pytest.mark.parametrize("name", list(CONTROLLER_FAULTS))
+def test_mode_protective_stop_and_tracking_error_stop_the_episode(tmp_path, name):
+    fault, reason = CONTROLLER_FAULTS[name]
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0, fault=fault)
+    assert reason.lower() in result.stop_reason.lower(), result.stop_reason
+    assert result.faulted and result.duration_s < 5.0
+    assert "Stop()" in snapshot["commands"]
+
+
+def test_a_stalled_feedback_is_not_reported_as_at_rest(tmp_path):
+    # The command generator is at rest after braking, but with no feedback nothing says the arm is.
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0,
+                                   fault=lambda w, hw, r: w.mock.call("stall_feedback", True))  # fmt: skip
+    assert_stopped(result, snapshot, "no valid feedback", measured=False)
+    assert not result.stopped_at_rest
+
+
+# ---------------------------------------------------------------- braking always ends in Stop()
+
+
+class _BadReplyArm:
+    """A NovaArm whose ServoJ fails with an unexpected error once braking has started."""
+
+    def __init__(self, arm):
+        self._arm, self.braking = arm, False
+
+    def __getattr__(self, name):
+        return getattr(self._arm, name)
+
+    def servo_j(self, *args):
+        if self.braking:
+            raise p.ProtocolError("malformed reply '0,{'")
+        return self._arm.servo_j(*args)
+
+
+def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(controller):
+    from app.control.motion import MotionController
+    from app.runtime.servo_loop import ServoLoop
+
+    cfg = sim_cfg()
+    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
+    arm.connect()
+    arm.enable()
+    try:
+        wrapped = _BadReplyArm(arm)
+        loop = ServoLoop(cfg, wrapped, MotionController(cfg)).start()
+        time.sleep(0.2)
+        wrapped.braking = True
+        loop.request_stop("operator stop")
+        assert loop.finished.wait(5.0)
+        assert "braking ended early: ProtocolError" in loop.stop_reason
+        assert controller.commands_received[-1] == "Stop()"
+    finally:
+        arm.close()
+
+
+def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
+    lower, upper = np.full(6, -1.0), np.full(6, 1.0)
+    s = ServoStreamer(lower, upper, np.full(6, 1.57), np.full(6, 4.0), np.full(6, 40.0), 0.008, 0.05)
+    s.reset(np.full(6, 0.9))
+    for _ in range(5):  # moving fast towards the upper limit
+        s.set_target(np.full(6, 1.0), np.full(6, 1.0))
+        s.step()
+    s._inp.current_velocity = np.full(6, 1.5)  # faster than it can brake before the limit
+    assert not s.set_target(np.full(6, 1.0))
+    assert s.rejected_targets >= 1
+
+
+# ---------------------------------------------------------------- signals to the main process
+
+
+def episode_process(mock_process, tmp_path, seconds=30):
+    args = [NOVA_UAD, "episode", "--config", str(CONFIG_DIR / "sim.yaml"), "--sleeping-policy", "--seconds",
+            str(seconds), "--runs-dir", str(tmp_path), "--set", f"robot.dashboard_port={mock_process.dashboard_port}",
+            "--set", f"robot.feedback_port={mock_process.feedback_port}", "--set", "uad.num_urgent=2",
+            "--set", "safety.feedback_stale_s=0.3", "--set", "safety.camera_stale_s=1.0",
+            "--set", "controller.stall_periods=10"]  # fmt: skip
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+
+
+def wait_streaming(mock_process, proc, servoj=150):
+    deadline = time.monotonic() + 90
+    while len(mock_process.call("arrivals", "servoj")) < servoj:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the episode never started streaming"
+        time.sleep(0.1)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_kept(tmp_path, sig):
+    with MockProcess(MockSettings()) as mock_process:
+        proc = episode_process(mock_process, tmp_path)
+        try:
+            wait_streaming(mock_process, proc)
+            sent_ns = time.monotonic_ns()
+            proc.send_signal(sig)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        stops = mock_process.call("arrivals", "stop", sent_ns)
+        servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
+        snapshot = mock_process.call("snapshot", 5)
+    assert len(stops) >= 1 and all(t <= stops[0] for t in servoj_after)
+    assert len(servoj_after) >= 2  # braked while streaming, not an abrupt Stop()
+    assert snapshot["speed_rad_s"] < 1e-6 and snapshot["overspeed_alarms"] == 0
+    records = list(tmp_path.glob("*/episode-*.json"))
+    assert len(records) == 1, (out, err)
+    record = json.loads(records[0].read_text())
+    assert record["stopped_at_rest"]
+    recording = subprocess.run([RERUN, "rrd", "verify", record["recording"]], capture_output=True, timeout=60)
+    assert recording.returncode == 0
+    if sig == signal.SIGINT:
+        assert proc.returncode == 0 and "operator stop (Ctrl-C)" in record["stop_reason"]
+    else:
+        assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
