@@ -167,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="process mode with and/or without real-time scheduling (default: both)")  # fmt: skip
     servo.add_argument("--seconds", type=float, default=10.0, help="episode length per run (default 10 s)")
     servo.add_argument("--json", action="store_true", help="print one JSON object")
+    faults = bench_sub.add_parser(
+        "faults",
+        help="every fault on the mock while the arm sweeps fast: detection, braking, Stop(), records (a few minutes)",
+    )
+    faults.add_argument("--config", default=str(DEFAULT_CONFIG), help="config file (default: configs/sim.yaml)")
+    faults.add_argument("--only", nargs="+", metavar="FAULT", help="run only these faults (names as printed)")
+    faults.add_argument("--json", action="store_true", help="print one JSON object")
+    faults.add_argument("--markdown", action="store_true", help="print the fault table the README shows, run nothing")
     remote = bench_sub.add_parser("remote", help="AAL and DBL local vs remote (gRPC, loopback) at 0, 5, 20 ms RTT")
     _add_config_args(remote)
     remote.add_argument("--seconds", type=SECONDS, default=5.0, help="episode length per setup (default 5 s)")
@@ -437,6 +445,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from drivers.dobot.bench import main_driver_bench
 
         return main_driver_bench(args)
+    if args.bench == "faults":
+        from pathlib import Path
+
+        from app.runtime.fault_bench import main_fault_bench
+
+        return main_fault_bench(args, Path(args.config))
     cfg = load_config(args.config, args.overrides)
     if args.bench == "remote":
         from app.remote.bench import main_remote_bench

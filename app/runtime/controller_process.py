@@ -410,6 +410,7 @@ class Controller:
         loop.run()
         ex["overruns"], ex["longest_overrun_run"] = loop.overruns, loop.longest_overrun_run
         ex["cpu_s"], ex["wall_s"] = time.process_time() - cpu0, time.monotonic() - wall0
+        ex["stop_started_ns"] = loop.stop_started_ns
         ex["faulted"], ex["at_rest"] = loop.faulted, loop.stopped_at_rest
         ex["servo_reason"] = x.encode(loop.stop_reason or "unknown")
         ex["servo_active"] = 0
@@ -645,13 +646,15 @@ class ControllerProcess:
                 session.drain()
 
     def _controller_lost(self, reason: str) -> None:
+        detected_ns = time.monotonic_ns()
         self.dead_reason = reason
         self._kill()
         delivered = self._deliver_stop()
         session = self._session
         if session is not None and not session.finished.is_set():
             session.drain()
-            session.end_lost(reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}")
+            session.end_lost(reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}",
+                             detected_ns)
 
     def _deliver_stop(self) -> str | None:
         """Connect to the dashboard and send Stop(); the reason it could not, or None."""
@@ -692,6 +695,7 @@ class ServoSession:
         self.stopped_at_rest = False
         self.overruns = 0
         self.longest_overrun_run = 0
+        self.stop_started_ns = 0
         self.cpu_percent = 0.0
         self.realtime = controller.realtime
         self._handles: dict[int, object] = {}
@@ -810,11 +814,13 @@ class ServoSession:
                 self.stop_reason = x.text(ex["servo_reason"])
                 self.faulted, self.stopped_at_rest = bool(ex["faulted"]), bool(ex["at_rest"])
                 self.overruns, self.longest_overrun_run = int(ex["overruns"]), int(ex["longest_overrun_run"])
+                self.stop_started_ns = int(ex["stop_started_ns"])
                 wall = float(ex["wall_s"])
                 self.cpu_percent = 100.0 * float(ex["cpu_s"]) / wall if wall > 0 else 0.0
                 self.finished.set()
 
-    def end_lost(self, reason: str) -> None:
+    def end_lost(self, reason: str, detected_ns: int) -> None:
         """The controller died or hung: the watcher killed it and delivered Stop() (or says why not)."""
         self.stop_reason, self.faulted, self.stopped_at_rest = reason, True, False
+        self.stop_started_ns = detected_ns
         self.finished.set()

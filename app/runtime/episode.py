@@ -322,10 +322,11 @@ class EpisodeRunner:
         if isinstance(loop, ServoLoop):
             return {"process": False, "realtime": "a thread of the main process", "realtime_granted": False,
                     "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
-                    "cpu_percent": round(100.0 * loop.cpu_s / loop.wall_s, 2) if loop.wall_s else 0.0}
+                    "cpu_percent": round(100.0 * loop.cpu_s / loop.wall_s, 2) if loop.wall_s else 0.0,
+                    "stop_started_ns": loop.stop_started_ns}
         return {"process": True, "realtime": loop.realtime, "realtime_granted": loop.controller.realtime_granted,
                 "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
-                "cpu_percent": round(loop.cpu_percent, 2)}  # fmt: skip
+                "cpu_percent": round(loop.cpu_percent, 2), "stop_started_ns": loop.stop_started_ns}  # fmt: skip
 
     def _wants_chunk(self, loop, timings, last_latency_s, t_act) -> bool:
         current, left, _ = loop.progress()

@@ -62,7 +62,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("last_command", "<f8", (6,)), ("has_last_command", "u1"),
         ("gripper_seq", "<u8"), ("gripper_target", "<f8"),
         ("overruns", "<i8"), ("longest_overrun_run", "<i4"),
-        ("realtime", TEXT), ("cpu_s", "<f8"), ("wall_s", "<f8"),
+        ("realtime", TEXT), ("cpu_s", "<f8"), ("wall_s", "<f8"), ("stop_started_ns", "<i8"),
     ])  # fmt: skip
 
 

@@ -113,6 +113,7 @@ class ServoLoop:
         self.overruns = 0
         self.longest_overrun_run = 0
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
+        self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
         self._cut_braking = threading.Event()
@@ -359,6 +360,7 @@ class ServoLoop:
         """Decelerate within the limits while streaming, then Stop(): Stop() is attempted whatever happens
         while braking (reconnecting once if the link is gone), and the arm is judged at rest by its
         measured joint speed, not by the command generator."""
+        self.stop_started_ns = time.monotonic_ns()
         try:
             self._brake()
         except Exception as exc:  # an unexpected reply or a bug while braking: still Stop()

@@ -56,19 +56,25 @@ class SleepingEngine:
 
     def _run(self) -> None:
         while (handle := self._jobs.get()) is not None:
-            schedule = self.settings.schedule
-            times = handle.times
-            time.sleep(self.t_vlm_s)
-            times.prefix_done_ns = time.monotonic_ns()
-            chunk = self._chunk(handle.chunk_id)
-            handle.model_actions = chunk
-            for step in range(schedule.num_steps):
-                time.sleep(self.t_d_s)
-                times.step_done_ns.append(time.monotonic_ns())
-                if handle.num_urgent and step + 1 == schedule.urgent_steps:
-                    times.urgent_release_ns = time.monotonic_ns()
-                    handle._release_urgent(chunk[: handle.num_urgent])
-            times.tail_release_ns = time.monotonic_ns()
-            if not handle.num_urgent:
-                times.urgent_release_ns = times.tail_release_ns
-            handle._release_all(chunk)
+            try:
+                self._compute(handle)
+            except RuntimeError as exc:  # a stand-in that fails (benches, tests) fails its chunk, as the engine does
+                handle._fail(exc)
+
+    def _compute(self, handle: ChunkHandle) -> None:
+        schedule = self.settings.schedule
+        times = handle.times
+        time.sleep(self.t_vlm_s)
+        times.prefix_done_ns = time.monotonic_ns()
+        chunk = self._chunk(handle.chunk_id)
+        handle.model_actions = chunk
+        for step in range(schedule.num_steps):
+            time.sleep(self.t_d_s)
+            times.step_done_ns.append(time.monotonic_ns())
+            if handle.num_urgent and step + 1 == schedule.urgent_steps:
+                times.urgent_release_ns = time.monotonic_ns()
+                handle._release_urgent(chunk[: handle.num_urgent])
+        times.tail_release_ns = time.monotonic_ns()
+        if not handle.num_urgent:
+            times.urgent_release_ns = times.tail_release_ns
+        handle._release_all(chunk)

@@ -52,6 +52,7 @@ MAX_PHYSICS_STEP_S = 0.05  # longer stalls of the mock process itself are not ca
 # received segment, so arrival times do not carry this process's own scheduling and GIL delays.
 SO_TIMESTAMPNS = 35
 ARRIVALS_KEPT = 200_000  # ~25 minutes of ServoJ at 8 ms
+MOTION_LOG_KEPT = 30_000  # the joints at every physics step, ~4 minutes at 8 ms
 
 
 @dataclass
@@ -112,6 +113,7 @@ class MockController:
         self.current_command_id = 0
         self.commands_received: list[str] = []
         self._arrivals: deque[tuple[int, str]] = deque(maxlen=ARRIVALS_KEPT)
+        self._motion_log: deque[tuple[int, list, list]] = deque(maxlen=MOTION_LOG_KEPT)
         self._alarms: list[dict] = []
         self._idle_since: float | None = None
         self._stop = threading.Event()
@@ -204,6 +206,11 @@ class MockController:
         key = name.lower()
         with self._lock:
             return [t for t, n in self._arrivals if n == key and t >= since_ns]
+
+    def motion(self, since_ns: int = 0) -> list[tuple[int, list, list]]:
+        """(time ns, joints rad, joint speeds rad/s) of the arm at each physics step since ``since_ns``."""
+        with self._lock:
+            return [entry for entry in self._motion_log if entry[0] >= since_ns]
 
     def alarms(self) -> list[dict]:
         """Every alarm the mock raised by itself (overspeed), with time, joint and implied speed."""
@@ -588,33 +595,46 @@ class MockController:
 
     # ---------------------------------------------------------------- joint model and feedback
     def _advance_queue(self, h: float) -> None:
-        motion = self.queue[0]
-        if motion.start is None:  # reaches the head of the queue: the controller checks what it implies
-            motion.start = self.reference.copy()
-            if motion.duration_s > 0:
-                speed = np.abs(motion.target - motion.start) / motion.duration_s
-                over = np.flatnonzero(speed > self.vmax + 1e-9)
-                if over.size:
-                    j = int(over[0])
-                    self._alarms.append({"alarm": OVERSPEED_ALARM, "time_ns": time.monotonic_ns(), "joint": j + 1,
-                                         "implied_rad_s": float(speed[j]), "limit_rad_s": float(self.vmax[j])})
-                    self.error_ids.append(OVERSPEED_ALARM)
-                    self.mode = m.ERROR
-                    self._halt()
-                    return
-        motion.elapsed_s += h
-        if motion.duration_s > 0:  # ServoJ: the reference reaches the target when its t has elapsed
+        """Run the queue for ``h`` seconds: a ServoJ that ends inside the step hands the rest of the step to
+        the next one, so the queue drains at exactly one ServoJ per ``t`` whatever the step length."""
+        while h > 1e-12 and self.queue and not self.braking:
+            motion = self.queue[0]
+            if motion.start is None and not self._head_is_feasible(motion):
+                return
+            if motion.duration_s == 0:  # MovJ: the reference runs to the target at a fraction of the speed limit
+                step = self.vmax * motion.speed_fraction * h
+                self.reference = self.reference + np.clip(motion.target - self.reference, -step, step)
+                if np.allclose(self.reference, motion.target, atol=1e-9) and np.allclose(self.q, motion.target,
+                                                                                          atol=1e-4):  # fmt: skip
+                    self.current_command_id = motion.id
+                    self.queue.popleft()
+                return
+            used = min(h, motion.duration_s - motion.elapsed_s)
+            motion.elapsed_s += used
+            h -= used
             fraction = min(1.0, motion.elapsed_s / motion.duration_s)
             self.reference = motion.start + fraction * (motion.target - motion.start)
-            done = fraction >= 1.0 - 1e-9
-        else:  # MovJ: the reference runs to the target at a fraction of the speed limit
-            step = self.vmax * motion.speed_fraction * h
-            self.reference = self.reference + np.clip(motion.target - self.reference, -step, step)
-            done = bool(np.allclose(self.reference, motion.target, atol=1e-9)) and bool(
-                np.allclose(self.q, motion.target, atol=1e-4))
-        if done:
-            self.current_command_id = motion.id
+            if motion.elapsed_s < motion.duration_s - 1e-12:
+                return
+            self.current_command_id = motion.id  # its t has elapsed: the reference is at its target
             self.queue.popleft()
+
+    def _head_is_feasible(self, motion: _Motion) -> bool:
+        """A motion reaching the head of the queue: the controller checks the joint speed it implies."""
+        motion.start = self.reference.copy()
+        if motion.duration_s <= 0:
+            return True
+        speed = np.abs(motion.target - motion.start) / motion.duration_s
+        over = np.flatnonzero(speed > self.vmax + 1e-9)
+        if not over.size:
+            return True
+        j = int(over[0])
+        self._alarms.append({"alarm": OVERSPEED_ALARM, "time_ns": time.monotonic_ns(), "joint": j + 1,
+                             "implied_rad_s": float(speed[j]), "limit_rad_s": float(self.vmax[j])})  # fmt: skip
+        self.error_ids.append(OVERSPEED_ALARM)
+        self.mode = m.ERROR
+        self._halt()
+        return False
 
     def _follow(self, h: float) -> None:
         """The joints: first-order lag behind the reference, speed and acceleration limited."""
@@ -641,6 +661,7 @@ class MockController:
                 else:  # disabled, powered off or hand-guided: no servo holds the joints
                     self.qd = np.zeros(6)
                     self.braking = False
+            self._motion_log.append((time.monotonic_ns(), self.q.tolist(), self.qd.tolist()))
             if self.mode == m.RUNNING and not self.queue:
                 now = time.monotonic()
                 self._idle_since = self._idle_since or now
