@@ -41,13 +41,12 @@ from app.errors import MotionStopped, StopSignal
 from app.runtime import exchange as x
 from app.runtime.servo_loop import Fault, ServoLoop, controller_fault
 from app.runtime.timeline import ExecutedAction
-from drivers.dobot.arm import ArmState, NovaArm, StaleFeedbackError
+from drivers.dobot.arm import STOP_DELIVERY_S, ArmState, NovaArm, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
 from drivers.dobot.protocol import DobotError
 
 READY_TIMEOUT_S = 60.0  # spawning re-imports the app (pinocchio, ruckig) in the child
 JOINT_LOG_EVERY = 4  # the recorder gets every 4th tick's joints (~31 Hz at 8 ms)
-STOP_DELIVERY_S = 1.0  # after the controller died: keep trying to reach the dashboard this long
 
 # Exceptions that cross the pipe by name (anything else arrives as RuntimeError with its text).
 _EXCEPTIONS = {cls.__name__: cls for cls in (ConnectionError, ConnectionLostError, StaleFeedbackError, MoveInterrupted,
@@ -134,6 +133,7 @@ class SharedChunk:
             return self._cached
         if int(record["chunk_id"]) != self.chunk_id:
             return None, f"chunk {self.chunk_id}: its shared-memory slot was reused while it executed"
+        self.num_urgent = int(record["num_urgent"])
         self.times.urgent_release_ns = int(record["urgent_release_ns"])
         self.times.tail_release_ns = int(record["tail_release_ns"])
         released = int(record["released"])
@@ -329,6 +329,7 @@ class Controller:
             q = move_to_joints(self.cfg, self.arm.state().q_rad, np.asarray(goal, dtype=float), send, self.kinematics,
                                speed_fraction, timeout_s, should_stop=should_stop, stop_now=stop_now)  # fmt: skip
         except MoveInterrupted:
+            self.ex["moving"] = 0  # braked: delivering Stop() to a slow controller is not a hang
             self._stop_quietly()
             raise
         finally:
@@ -406,7 +407,10 @@ class Controller:
             ex["tick_count"] = count + 1
             ex["last_command"] = q
 
-        loop.after_tick, loop.after_brake_tick = after_tick, after_brake_tick
+        loop.after_tick, loop.after_brake_tick, loop.heartbeat = after_tick, after_brake_tick, self.heartbeat
+        # Delivering Stop() may wait on a slow controller for seconds: not a hang (the watcher only judges
+        # the heartbeat while something is streamed).
+        loop.streaming_ended = lambda: ex.__setitem__("servo_active", 0)
         loop.run()
         ex["overruns"], ex["longest_overrun_run"] = loop.overruns, loop.longest_overrun_run
         ex["cpu_s"], ex["wall_s"] = time.process_time() - cpu0, time.monotonic() - wall0
@@ -626,7 +630,8 @@ class ControllerProcess:
     # ------------------------------------------------------------------ the watcher thread
     def _watch(self) -> None:
         """Death or a hung heartbeat of the controller; drains the running session's rings."""
-        stall_ns = self.cfg.controller.stall_periods * self.period_s * 1e9
+        # A tick may legitimately wait for a ServoJ reply up to its deadline: hung is silent for longer.
+        stall_ns = (self.cfg.controller.stall_periods * self.period_s + self.cfg.robot.servoj_reply_timeout_s) * 1e9
         sentinel = self._proc.sentinel
         while not self._closing:
             died = multiprocessing.connection.wait([sentinel], timeout=self.period_s / 2)
@@ -662,7 +667,7 @@ class ControllerProcess:
         deadline = time.monotonic() + STOP_DELIVERY_S
         why = "no attempt"
         while time.monotonic() < deadline:
-            client = DashboardClient(r.address, r.dashboard_port, min(r.connect_timeout_s, 0.5), r.reply_timeout_s)
+            client = DashboardClient(r.address, r.dashboard_port, min(r.connect_timeout_s, 0.5), STOP_DELIVERY_S)
             try:
                 client.connect()
                 client.request("Stop()")
@@ -741,8 +746,9 @@ class ServoSession:
     def _publish(self, slot_index: int, handle) -> None:
         """The actions the handle has released so far into its slot (called on each release)."""
         actions, error = handle.snapshot()
+        # U too: a remote chunk learns it with its first part, after the offer.
         fields = {"urgent_release_ns": handle.times.urgent_release_ns, "tail_release_ns": handle.times.tail_release_ns,
-                  "error": x.encode(error or "")}  # fmt: skip
+                  "error": x.encode(error or ""), "num_urgent": handle.num_urgent}  # fmt: skip
         with self.controller.publish_lock:
             if not self.controller.exchange_open:
                 return  # the episode and its controller are gone

@@ -30,7 +30,7 @@ from app.control.safety import SafetyViolation
 from app.runtime.timeline import ExecutedAction
 from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, ReplyTimeoutError
-from drivers.dobot.protocol import MODE_ENABLE, MODE_RUNNING, DobotError, EmergencyStopError, RobotAlarmError
+from drivers.dobot.protocol import MODE_ENABLE, MODE_RUNNING, DobotError
 
 BRAKE_TIMEOUT_S = 3.0
 JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
@@ -114,6 +114,8 @@ class ServoLoop:
         self.longest_overrun_run = 0
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
         self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
+        self.heartbeat = None  # called while the controlled stop waits (the controller process's liveness)
+        self.streaming_ended = None  # called before Stop() is delivered: nothing is streamed from here on
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
         self._cut_braking = threading.Event()
@@ -323,9 +325,9 @@ class ServoLoop:
                     time.sleep(delay)
                 else:  # late: skip the missed ticks (counted as an overrun on the next one), never burst
                     next_tick = time.monotonic()
-        except (RobotAlarmError, EmergencyStopError) as exc:
-            self.stop_reason, self.faulted = f"{self._controller_state_reason()}ServoJ refused: {exc}", True
-        except (Fault, StaleFeedbackError, ConnectionError, ReplyTimeoutError, DobotError, QueueLagError, IKError,
+        except DobotError as exc:  # refused: the feedback (a packet or two behind the reply) may say why
+            self.stop_reason, self.faulted = f"{self._controller_state_reason()}{type(exc).__name__}: {exc}", True
+        except (Fault, StaleFeedbackError, ConnectionError, ReplyTimeoutError, QueueLagError, IKError,
                 SafetyViolation) as exc:  # fmt: skip
             self.stop_reason, self.faulted = f"{type(exc).__name__}: {exc}", True
         except Exception as exc:  # a bug: still stop the arm, and say what happened
@@ -348,13 +350,8 @@ class ServoLoop:
             state = self.arm.state()
         except (StaleFeedbackError, ConnectionError):
             return ""
-        if state.estop:
-            return "emergency stop active on the controller; "
-        if state.collision:
-            return "collision detected by the controller; "
-        if state.error:
-            return f"robot error (mode {state.mode_name}); "
-        return ""
+        reason = controller_fault(state, None, self.cfg.safety.max_tracking_error_rad)
+        return f"{reason}; " if reason else ""
 
     def _controlled_stop(self) -> None:
         """Decelerate within the limits while streaming, then Stop(): Stop() is attempted whatever happens
@@ -365,6 +362,8 @@ class ServoLoop:
             self._brake()
         except Exception as exc:  # an unexpected reply or a bug while braking: still Stop()
             self.stop_reason = f"{self.stop_reason}; braking ended early: {type(exc).__name__}: {exc}"
+        if self.streaming_ended is not None:
+            self.streaming_ended()
         try:
             self.arm.stop_reconnecting()
         except Exception as exc:
@@ -399,6 +398,8 @@ class ServoLoop:
         """The measured joints come to rest (every joint below 1 mrad/s) within ``within_s`` of Stop()."""
         deadline = time.monotonic() + within_s
         while True:
+            if self.heartbeat is not None:
+                self.heartbeat()
             try:
                 if np.abs(self.arm.state().qd_rad_s).max() < REST_SPEED_RAD_S:
                     return True

@@ -17,6 +17,8 @@ from drivers.dobot import protocol as p
 from drivers.dobot.dashboard import DashboardClient
 from drivers.dobot.feedback import FeedbackClient
 
+STOP_DELIVERY_S = 3.0  # how long a Stop() is worth waiting and reconnecting for
+
 
 class QueueLagError(RuntimeError):
     """The controller's motion queue fell too far behind the ServoJ commands sent."""
@@ -171,26 +173,27 @@ class NovaArm:
         self.dashboard.request("StopDrag()")
 
     def stop(self) -> None:
-        self.dashboard.request("Stop()")
+        # Stopping anyway: a slow controller's answer is worth waiting for longer than other replies.
+        self.dashboard.request("Stop()", max(self.robot.reply_timeout_s, STOP_DELIVERY_S))
 
-    def stop_reconnecting(self, within_s: float = 1.0) -> None:
-        """Stop(); if the dashboard link is gone (a reply timeout closes it), reconnect once to deliver it.
-        Nothing else is ever sent on the new connection: motion does not resume by itself."""
+    def stop_reconnecting(self, within_s: float = STOP_DELIVERY_S) -> None:
+        """Stop(); if the dashboard link is gone (a reply timeout closes it), reconnect to deliver it, for up
+        to ``within_s``. Nothing else is ever sent on the new connection: motion does not resume by itself."""
         try:
             self.stop()
             return
         except (ConnectionError, TimeoutError):
             pass
         deadline = time.monotonic() + within_s
-        while True:  # the controller frees its one dashboard slot when it notices the old socket closed
+        while True:  # the controller frees its one dashboard slot only when it notices the old socket closed
             try:
                 self.dashboard.connect()
-                break
-            except ConnectionError:
+                self.stop()
+                return
+            except ConnectionError:  # refused, or accepted and closed at once while the slot is still held
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.02)
-        self.stop()
 
     def emergency_stop(self, engage: bool = True) -> None:
         self.dashboard.request(p.simple("EmergencyStop", int(engage)))

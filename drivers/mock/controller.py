@@ -271,7 +271,10 @@ class MockController:
 
     def set_not_running(self, stuck: bool = True) -> None:
         """Enabled and without error, but the queue never starts: the mode stays ENABLE, nothing moves."""
-        self._not_running = stuck
+        with self._lock:
+            self._not_running = stuck
+            if stuck and self.mode == m.RUNNING:
+                self.mode = m.ENABLE
 
     def enter_error(self, alarm_id: int = 22) -> None:
         with self._lock:

@@ -132,12 +132,13 @@ def test_each_watchdog_fires_and_stops_the_arm(tmp_path, name):
     verify_recording(result.recording)
 
 
-def test_dropped_dashboard_is_reported_and_never_reconnected(tmp_path):
+def test_dropped_dashboard_is_reported_and_reconnected_only_to_send_stop(tmp_path):
     result, snapshot = run_episode(
         tmp_path, sim_cfg(), seconds=6.0, fault=lambda w, hw, r: w.mock.call("drop_dashboard")
     )
     assert "connection lost" in result.stop_reason and result.faulted and result.duration_s < 5.0
-    assert "Stop() not delivered" in result.stop_reason
+    assert "Stop() not delivered" not in result.stop_reason
+    assert snapshot["commands"][-1] == "Stop()"  # the one command sent on the new connection
 
 
 class FailingEngine(SleepingEngine):

@@ -135,6 +135,9 @@ def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(contr
     arm.connect()
     arm.enable()
     try:
+        deadline = time.monotonic() + 2.0
+        while not arm.state().enabled and time.monotonic() < deadline:
+            time.sleep(0.01)
         wrapped = _BadReplyArm(arm)
         loop = ServoLoop(cfg, wrapped, MotionController(cfg)).start()
         time.sleep(0.2)
