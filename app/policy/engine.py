@@ -40,6 +40,7 @@ class EngineSettings:
     ghost_correction: bool
     executed_actions: int
     action_representation: str
+    action_frame: str = "base"
 
     @classmethod
     def from_config(cls, cfg: Config, num_urgent: int | None = None) -> EngineSettings:
@@ -59,6 +60,7 @@ class EngineSettings:
             ghost_correction=u.mode == "uad" and u.ghost_correction,
             executed_actions=cfg.policy.executed_actions,
             action_representation=cfg.policy.action_representation,
+            action_frame=cfg.policy.action_frame,
         )
 
 
@@ -255,6 +257,7 @@ class InferenceEngine:
                 self.layout,
                 settings.action_representation,
                 reconcile=settings.schedule.reconcile,
+                frame=settings.action_frame,
             )
         elif result.ghost is not None:
             handle.ghost = self._postprocess(result.ghost)

@@ -75,3 +75,48 @@ def test_refused_without_tr_or_with_bad_sizes():
         ghost_action_correction(chunk_of(), chunk_of()[:10], 10, 10, LAYOUT, "ee_incremental")
     with pytest.raises(GACError, match="ghost actions have shape"):
         ghost_action_correction(chunk_of(), chunk_of()[:3], 2, 10, LAYOUT, "ee_incremental")
+
+
+def _pose_after(actions, frame):
+    """The pose the ActionConverter reaches from the identity through incremental actions."""
+    pose = pin.SE3.Identity()
+    for a in actions:
+        delta = pin.SE3(pin.exp3(a[3:6]), a[0:3])
+        pose = pose * delta if frame == "tool" else pin.SE3(delta.rotation @ pose.rotation, pose.translation + a[0:3])
+    return pose
+
+
+@pytest.mark.parametrize("frame", ["base", "tool"])
+def test_zero_tail_ends_exactly_on_the_ghost_pose(frame):
+    u, s = 3, 10
+    chunk = chunk_of(seed=3)
+    chunk[u:, :6] = 0.0  # the tail holds still: the corrections alone must close the whole error
+    ghost = chunk[:u] + np.random.default_rng(4).normal(scale=0.05, size=(u, 7))
+    ghost[:, 6] = chunk[:u, 6]
+    out = ghost_action_correction(chunk, ghost, u, s, LAYOUT, "ee_incremental", frame=frame)
+    reached = _pose_after(out[:s], frame)
+    wanted = _pose_after(ghost, frame)
+    np.testing.assert_allclose(reached.rotation, wanted.rotation, atol=1e-12)
+    np.testing.assert_allclose(reached.translation, wanted.translation, atol=1e-12)
+    np.testing.assert_array_equal(out[:, 6], chunk[:, 6])
+
+
+def test_tool_frame_correction_composes_on_the_right():
+    u, s = 2, 6
+    chunk = chunk_of(seed=5)
+    ghost = chunk[:u] + np.random.default_rng(6).normal(scale=0.05, size=(u, 7))
+    out = ghost_action_correction(chunk, ghost, u, s, LAYOUT, "ee_incremental", frame="tool")
+    released = _pose_after(chunk[:u], "tool")
+    step = pin.exp6(pin.log6(released.inverse() * _pose_after(ghost, "tool")) / (s - u))
+    for j in range(u, s):
+        expected = pin.SE3(pin.exp3(chunk[j, 3:6]), chunk[j, 0:3]) * step
+        np.testing.assert_allclose(pin.exp3(out[j, 3:6]), expected.rotation, atol=1e-12)
+        np.testing.assert_allclose(out[j, 0:3], expected.translation, atol=1e-12)
+    np.testing.assert_array_equal(out[s:], chunk[s:])
+    np.testing.assert_array_equal(out[:u], chunk[:u])
+
+
+def test_tool_frame_needs_translation_and_rotation():
+    rotation_only = ActionLayout(translation=(), rotation=(3, 4, 5), gripper=(6,))
+    with pytest.raises(GACError, match="tool frame needs"):
+        ghost_action_correction(chunk_of(), chunk_of()[:2], 2, 10, rotation_only, "ee_incremental", frame="tool")
