@@ -31,6 +31,7 @@ from app.policy.engine import InferenceError
 from app.runtime.controller_process import ControllerProcess, connect_and_enable
 from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop, joint_logger
+from app.runtime.smoothness import smoothness, speeds_at_action_start
 from app.runtime.timeline import ChunkTiming, compute_figures
 from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
@@ -63,6 +64,13 @@ class EpisodeResult:
     dropped_log_records: int
     network_ms: float
     per_chunk: list = field(default_factory=list)
+    tick_delay_ms: float = 0.0  # availability (or due) to start tick, beside AAL, never part of it
+    tail_blocking_ms: float = 0.0  # mean per UAD chunk; above 0.2 ms the tuned U no longer fits
+    stops_inside_chunks: int = 0
+    stops_at_chunk_boundaries: int = 0
+    mean_sq_jerk_rad2_s6: float = 0.0  # commanded joints, over the time in motion
+    time_in_motion_s: float = 0.0
+    speed_at_action_start_rad_s: list = field(default_factory=list)  # per action index, median over chunks
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self))
@@ -293,6 +301,9 @@ class EpisodeRunner:
             recorder.event(time.monotonic_ns(), f"stop: {loop.stop_reason}", "WARN" if loop.faulted else "INFO")
             recorder.close()
         periods = np.diff(np.asarray(loop.tick_ns)) / 1e6 if len(loop.tick_ns) > 2 else np.zeros(1)
+        motion = smoothness(loop.tick_ns, loop.tick_q_command, loop.executed, cfg.robot.servo_period_s, t_act)
+        speeds_at = [speeds_at_action_start(loop.tick_ns, loop.tick_q_command, loop.executed, i,
+                                            cfg.robot.servo_period_s) for i in range(cfg.policy.executed_actions)]
         result = EpisodeResult(
             episode_id=episode_id, mode=cfg.uad.mode, parameters=self.parameters, started_at=started_at,
             duration_s=(time.monotonic_ns() - start_ns) / 1e9, chunks=len(timings),
@@ -305,6 +316,10 @@ class EpisodeRunner:
             controller=self._controller_figures(loop),
             dropped_log_records=recorder.dropped if recorder else 0, network_ms=figures.network_ms,
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
+            tick_delay_ms=figures.tick_delay_ms, tail_blocking_ms=figures.tail_blocking_ms,
+            stops_inside_chunks=motion.stops_inside_chunks, stops_at_chunk_boundaries=motion.stops_at_boundaries,
+            mean_sq_jerk_rad2_s6=motion.mean_sq_jerk_rad2_s6, time_in_motion_s=motion.time_in_motion_s,
+            speed_at_action_start_rad_s=[float(np.median(v)) if v else 0.0 for v in speeds_at],
         )  # fmt: skip
         (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
         return result

@@ -9,11 +9,14 @@ from app.errors import UserError
 from app.policy.engine import EngineSettings, InferenceEngine
 from app.runtime.timeline import ChunkTiming
 from app.runtime.tune_u import (
+    BLOCKING_THRESHOLD_MS,
     NoUrgentCountQualifies,
     TuneResult,
     cache_key,
     checkpoint_identity,
+    device_model,
     load_cached,
+    sampler_version,
     store_cached,
     tune_u,
 )
@@ -57,11 +60,14 @@ def tune_num_urgent(cfg: Config, loaded, trials: int = 5) -> TuneResult:
 
 
 def tune_key(cfg: Config, remote: bool = False) -> str:
+    import torch
+
     from app.policy.loading import resolve
 
     p, u = cfg.policy, cfg.uad
     return cache_key(checkpoint_identity(resolve(p.checkpoint_dir)), p.device, p.dtype, u.num_steps, u.urgent_steps,
-                     p.executed_actions, 1.0 / p.action_rate_hz, remote)  # fmt: skip
+                     p.executed_actions, 1.0 / p.action_rate_hz, remote, device_model(p.device),
+                     torch.get_num_threads(), sampler_version())  # fmt: skip
 
 
 def resolve_num_urgent(cfg: Config, loaded, log=print) -> int:
@@ -175,6 +181,15 @@ def summarize(result, out=print) -> None:
         f"  AAL {result.aal_ms:.2f} ms   DBL {result.dbl_ms:.2f} ms per chunk   waits {result.wait_ms:.1f} ms"
         + (f"   link {result.network_ms:.2f} ms per chunk" if result.network_ms else "")
     )
+    out(f"  tick delay {result.tick_delay_ms:.2f} ms per action (beside AAL)   stops: "
+        f"{result.stops_inside_chunks} inside chunks, {result.stops_at_chunk_boundaries} at chunk boundaries   "
+        f"jerk {result.mean_sq_jerk_rad2_s6:.3g} rad^2/s^6")  # fmt: skip
+    if result.mode == "uad":
+        out(f"  mean tail blocking {result.tail_blocking_ms:.3f} ms per chunk")
+        if result.tail_blocking_ms > BLOCKING_THRESHOLD_MS:
+            u = result.parameters.get("num_urgent")
+            out(f"  warning: tail blocking above the {BLOCKING_THRESHOLD_MS} ms rule: U={u} no longer hides the "
+                "tail on this machine's load (nova-uad tune-u, or --set uad.num_urgent=...)")
     out(f"  servo period p50 {result.servo_period_ms['p50']:.2f} ms  p99 {result.servo_period_ms['p99']:.2f} ms  "
         f"max {result.servo_period_ms['max']:.2f} ms")  # fmt: skip
     c = result.controller

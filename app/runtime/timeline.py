@@ -1,16 +1,31 @@
-"""The action timeline and the paper's latency figures (../shared/DESIGN.md, paper App. B).
+"""The action timeline and the paper's latency figures (../shared/DESIGN.md, paper Sec. 5.1, App. B, D).
 
-Every executed action has the time it became available to the controller and the time it was
-due. Due times follow the execution itself: the first action of an episode is due when the
-episode starts, and each next one is due one action period after the previous one started,
-d_{j+1} = max(d_j, a_j) + T_act, so waits shift everything after them. From that:
+Each executed action j carries what the servo loop lived: its availability a_j (urgent or tail
+release of its chunk), its due time d_j (when the loop's action clock needed it; for the first
+action of a chunk after a wait, when the loop started waiting, i.e. the chunk's request), the tick
+s_j at which it started, and its chunk's request time r. From those:
 
-* AAL, average action availability latency: the mean over executed actions of max(0, a_j - d_j).
-  Computation hidden behind execution does not count.
-* DBL, DiT blocking latency, per inference: the part of the controller's waiting that overlaps
-  that chunk's denoising, [prefix_done, tail_release]; T_VLM is everything before the first
-  expert step, pre-processing included.
-* Hidden computation: the chunk's denoising time that overlapped execution, not waiting.
+* AAL, average action availability latency (Sec. 5.1: "the waiting time from requesting an
+  action until it becomes available, averaged over all executed actions"):
+  AAL = mean_j max(0, a_j - d_j). Computation hidden behind execution does not count.
+* Tick delay, reported beside AAL and never folded into it: s_j - max(a_j, d_j), the servo tick
+  quantisation (an action available between ticks starts at the next tick).
+* DBL, DiT blocking latency (App. D): per inference, the part of the controller's waiting
+  [d_j, max(d_j, a_j)] that overlaps that chunk's expert steps. The expert-step windows are bounded
+  by the step stamps: step 1 runs from prefix_done to the first stamp, step i from the previous
+  stamp (or the urgent release, when that came in between) to its own; post-processing, the ghost
+  pass and GAC after the last stamp are not DiT time. T_D is the mean window length; T_VLM is
+  prefix_done - r, pre-processing included.
+* Hidden computation: the chunk's expert-step time that overlapped execution, not waiting.
+* Tail blocking (App. C's figure for choosing U), per UAD chunk: the waiting of its tail actions,
+  sum over j >= U of max(0, a_j - d_j).
+
+The Appendix-B model these are checked against (Eq. 10 and 11 of the paper):
+  vanilla  AAL = (T_VLM + N T_D) / S                                   (Eq. 10)
+  UAER     AAL = (T_VLM + K T_D + max((N - K) T_D - U T_act, 0)) / S   (Eq. 11)
+
+Actions without servo-loop times (due_ns == 0, e.g. scripted tests) fall back to a reconstructed
+due time: the first action is due at the start, each next one T_act after the previous started.
 """
 
 from __future__ import annotations
@@ -54,6 +69,8 @@ class ChunkFigures:
     t_d_ms: float  # mean expert step (0 when the steps were not timed, e.g. RTC)
     actions: int
     network_ms: float = 0.0
+    tick_delay_ms: float = 0.0  # mean over the chunk's actions, beside AAL (not part of it)
+    tail_blocking_ms: float = 0.0
 
 
 @dataclass
@@ -65,14 +82,33 @@ class EpisodeFigures:
     actions: int
     chunks: list[ChunkFigures]
     network_ms: float = 0.0  # mean per chunk
+    tick_delay_ms: float = 0.0  # mean over executed actions with a start tick
+    tail_blocking_ms: float = 0.0  # mean over chunks with urgent actions
 
 
 def due_times(executed: list[ExecutedAction], start_ns: int, action_period_ns: int) -> list[int]:
+    """d_j: the servo loop's own due time where it recorded one, else reconstructed from the previous start."""
     due, out = start_ns, []
     for action in executed:
-        out.append(due)
-        due = max(due, action.available_ns) + action_period_ns
+        d = action.due_ns or due
+        out.append(d)
+        started = action.start_ns or max(d, action.available_ns)
+        due = started + action_period_ns
     return out
+
+
+def expert_step_windows(chunk: ChunkTiming) -> list[tuple[int, int]]:
+    """The DiT evaluations' time windows from the step stamps; one window up to the tail release when
+    the steps were not timed (RTC, remote)."""
+    if not chunk.step_done_ns:
+        return [(chunk.prefix_done_ns, chunk.tail_release_ns)]
+    windows, begin = [], chunk.prefix_done_ns
+    for done in chunk.step_done_ns:
+        if begin <= chunk.urgent_release_ns < done:  # the urgent post-processing ran before this step
+            begin = chunk.urgent_release_ns
+        windows.append((begin, done))
+        begin = done
+    return windows
 
 
 def _overlap(a0: int, a1: int, b0: int, b1: int) -> int:
@@ -84,12 +120,17 @@ def compute_figures(
 ) -> EpisodeFigures:
     due = due_times(executed, start_ns, action_period_ns)
     waits = [(d, max(d, a.available_ns)) for d, a in zip(due, executed)]
+    ticks = [(a.chunk_id, a.start_ns - w1) for (_, w1), a in zip(waits, executed) if a.start_ns]
     per_chunk = []
     for chunk in chunks:
         mine = [w for w, a in zip(waits, executed) if a.chunk_id == chunk.chunk_id]
-        blocked = sum(_overlap(w0, w1, chunk.prefix_done_ns, chunk.tail_release_ns) for w0, w1 in waits)
-        denoise = max(0, chunk.tail_release_ns - chunk.prefix_done_ns)
+        windows = expert_step_windows(chunk)
+        blocked = sum(_overlap(w0, w1, s0, s1) for w0, w1 in waits for s0, s1 in windows)
+        denoise = sum(s1 - s0 for s0, s1 in windows)
         total_wait = sum(w1 - w0 for w0, w1 in mine)
+        my_ticks = [t for c, t in ticks if c == chunk.chunk_id]
+        tail_wait = sum(w1 - w0 for (w0, w1), a in zip(waits, executed)
+                        if a.chunk_id == chunk.chunk_id and a.kind == "tail")  # fmt: skip
         per_chunk.append(
             ChunkFigures(
                 chunk_id=chunk.chunk_id,
@@ -98,14 +139,15 @@ def compute_figures(
                 wait_ms=total_wait / 1e6,
                 hidden_ms=max(0, denoise - blocked) / 1e6,
                 t_vlm_ms=(chunk.prefix_done_ns - chunk.request_ns) / 1e6,
-                t_d_ms=(chunk.step_done_ns[-1] - chunk.prefix_done_ns) / len(chunk.step_done_ns) / 1e6
-                if chunk.step_done_ns
-                else 0.0,
+                t_d_ms=denoise / len(windows) / 1e6 if chunk.step_done_ns else 0.0,
                 actions=len(mine),
                 network_ms=chunk.network_ns / 1e6,
+                tick_delay_ms=sum(my_ticks) / len(my_ticks) / 1e6 if my_ticks else 0.0,
+                tail_blocking_ms=tail_wait / 1e6 if chunk.num_urgent else 0.0,
             )
         )
     total_wait = sum(w1 - w0 for w0, w1 in waits)
+    uad_chunks = [c for c, t in zip(per_chunk, chunks) if t.num_urgent]
     return EpisodeFigures(
         aal_ms=total_wait / len(executed) / 1e6 if executed else 0.0,
         dbl_ms=sum(c.dbl_ms for c in per_chunk) / len(per_chunk) if per_chunk else 0.0,
@@ -114,11 +156,13 @@ def compute_figures(
         actions=len(executed),
         chunks=per_chunk,
         network_ms=sum(c.network_ms for c in per_chunk) / len(per_chunk) if per_chunk else 0.0,
+        tick_delay_ms=sum(t for _, t in ticks) / len(ticks) / 1e6 if ticks else 0.0,
+        tail_blocking_ms=sum(c.tail_blocking_ms for c in uad_chunks) / len(uad_chunks) if uad_chunks else 0.0,
     )
 
 
 def analytic_aal_ms(t_vlm_ms: float, t_d_ms: float, n: int, k: int, u: int, s: int, t_act_ms: float) -> float:
-    """The paper's model: vanilla (u = 0) (T_VLM + N T_D)/S; UAD adds the unhidden tail."""
+    """The paper's model: vanilla (u = 0) Eq. 10, (T_VLM + N T_D)/S; UAD Eq. 11 adds the unhidden tail."""
     if u == 0 or k >= n:
         return (t_vlm_ms + n * t_d_ms) / s
     return (t_vlm_ms + k * t_d_ms + max((n - k) * t_d_ms - u * t_act_ms, 0.0)) / s

@@ -3,7 +3,10 @@
 For each U in 1..S-1 at the configured K, chunks are sampled and played against a simulated
 consumer that takes one action every T_act from the urgent release on (no arm motion): the tail
 blocks by max(0, tail_release - (urgent_release + U * T_act)). Results are cached per
-(checkpoint, device, dtype, N, K, S, T_act, local or remote policy).
+(checkpoint, device and its model (GPU name or CPU model name), torch threads, dtype, N, K, S,
+T_act, local or remote policy, sampler code version): a different card, thread count or sampler
+may need another U. Tuning runs on an idle engine; each episode's summary reports the tail
+blocking it really met and warns above 0.2 ms.
 """
 
 from __future__ import annotations
@@ -57,9 +60,38 @@ def tune_u(
     )
 
 
-def cache_key(checkpoint: str, device: str, dtype: str, n: int, k: int, s: int, t_act_s: float, remote: bool) -> str:
-    parts = [checkpoint, device, dtype, str(n), str(k), str(s), f"{t_act_s:.6f}", "remote" if remote else "local"]
+SAMPLER_SOURCES = ("uad.py", "per_token_time.py")  # in app/policy: the code whose speed U is tuned for
+
+
+def cache_key(checkpoint: str, device: str, dtype: str, n: int, k: int, s: int, t_act_s: float, remote: bool,
+              device_model: str = "", threads: int = 0, sampler_version: str = "") -> str:  # fmt: skip
+    parts = [checkpoint, device, device_model, f"threads={threads}", dtype, str(n), str(k), str(s), f"{t_act_s:.6f}",
+             "remote" if remote else "local", f"sampler={sampler_version}"]  # fmt: skip
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16] + ":" + "|".join(parts[1:])
+
+
+def device_model(device: str) -> str:
+    """The GPU's name for a CUDA device, else the CPU's model name from /proc/cpuinfo."""
+    import torch
+
+    if device.startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown cpu"
+
+
+def sampler_version() -> str:
+    """A short hash of the sampler's source files."""
+    policy_dir = Path(__file__).resolve().parent.parent / "policy"
+    digest = hashlib.sha256()
+    for name in SAMPLER_SOURCES:
+        digest.update((policy_dir / name).read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def checkpoint_identity(checkpoint_dir: Path) -> str:

@@ -87,3 +87,44 @@ def test_tune_u_picks_the_u_the_formula_predicts():
 def test_tune_u_refuses_when_no_u_qualifies():
     with pytest.raises(NoUrgentCountQualifies, match="set one with --set uad.num_urgent"):
         tune_u(FakeModel(130, 80, 10, 1).sample, S, 0.05)
+
+
+def test_real_due_times_and_tick_delay_kept_apart():
+    # the servo loop needed action 0 at 100 ms (its request), it was available at 150, started at the tick at 154
+    chunk = ChunkTiming(0, 100 * MS, 120 * MS, 150 * MS, 150 * MS, 0, [150 * MS])
+    executed = [ExecutedAction(0, 0, 150 * MS, "tail", due_ns=100 * MS, start_ns=154 * MS),
+                ExecutedAction(0, 1, 150 * MS, "tail", due_ns=204 * MS, start_ns=206 * MS)]  # fmt: skip
+    fig = compute_figures(executed, [chunk], 0, T_ACT)
+    assert fig.aal_ms == pytest.approx(50 / 2)  # only the 50 ms wait, none of the tick delays
+    assert fig.tick_delay_ms == pytest.approx((4 + 2) / 2)
+    assert fig.chunks[0].tick_delay_ms == pytest.approx(3)
+
+
+def test_dbl_and_t_d_bounded_by_the_expert_steps():
+    # K=1, U=2, N=3: steps end at 30, 60 (after the urgent release at 35), 80; post-processing + GAC until 100
+    chunk = ChunkTiming(0, 0, 10 * MS, 35 * MS, 100 * MS, 2, [30 * MS, 60 * MS, 80 * MS])
+    executed = [ExecutedAction(0, 0, 35 * MS, "urgent", due_ns=1, start_ns=35 * MS),
+                ExecutedAction(0, 1, 35 * MS, "urgent", due_ns=36 * MS, start_ns=36 * MS),
+                ExecutedAction(0, 2, 100 * MS, "tail", due_ns=40 * MS, start_ns=100 * MS)]  # fmt: skip
+    fig = compute_figures(executed, [chunk], 0, T_ACT)
+    c = fig.chunks[0]
+    assert c.t_d_ms == pytest.approx((20 + 25 + 20) / 3)  # [10,30], [35,60], [60,80]
+    # waits [0,35] and [40,100] overlap the steps by 20 + 0 and 20 + 20 ms
+    assert c.dbl_ms == pytest.approx(60)
+    assert c.hidden_ms == pytest.approx(65 - 60)
+
+
+def test_tail_blocking_is_the_tail_actions_wait():
+    executed, chunks = script(130 * MS, 20 * MS, 10, 1, 2, chunks=2)  # 180 ms tail, 100 ms of urgent actions
+    fig = compute_figures(executed, chunks, 0, T_ACT)
+    assert fig.tail_blocking_ms == pytest.approx(80)
+
+
+def test_tune_key_names_the_device_model_threads_and_sampler_version():
+    from app.runtime import tune_u as tu
+
+    base = tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 2, "abc")
+    assert "Some CPU" in base and "threads=2" in base and "sampler=abc" in base
+    assert base != tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 4, "abc")
+    assert base != tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 2, "abd")
+    assert len(tu.sampler_version()) == 12 and tu.device_model("cpu")
