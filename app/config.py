@@ -227,7 +227,7 @@ class UADConfig:
     num_steps: int = field(default=10, metadata=_check(1, 100))
     urgent_steps: int = field(default=1, metadata=_check(1, 100))
     num_urgent: int | Literal["auto"] = "auto"
-    reconcile: bool = True
+    reconcile: bool = True  # TR; off: released urgent tokens stay frozen at t = 0 as context (the paper does not say)
     ghost_correction: bool = False
 
 

@@ -83,7 +83,9 @@ uad:
   num_steps: 10                # N: denoising steps of the tail (and of vanilla)
   urgent_steps: 1              # K: denoising steps before the urgent actions are released
   num_urgent: auto             # U: urgent actions per chunk, an integer in 1..S-1 or auto (tuned)
-  reconcile: true              # Trajectory Reconciliation
+  reconcile: true              # Trajectory Reconciliation. Off (UAER alone): the released urgent tokens stay
+                               # frozen at t = 0 as context for the tail's remaining steps; the paper does
+                               # not specify this case, it is this implementation's choice
   ghost_correction: false      # GAC: only for incremental actions (ee_incremental) with reconcile on
 
 safety:
