@@ -86,11 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
         b.add_argument(
             "--full-size",
             action="store_true",
-            help="full pi0.5 architecture, random weights, built on policy.device (for a GPU)",
+            help="full pi0.5 architecture, random weights, on policy.device (a GPU; CPU bfloat16 for a step ratio)",
         )
         b.add_argument("--json", action="store_true", help="print one JSON object")
         if name == "inference":
-            b.add_argument("--repeats", type=int, default=20, help="timed chunks per mode (default 20)")
+            b.add_argument("--repeats", type=int, default=None,
+                           help="timed rounds, one chunk per mode each (default 20; 2 with --full-size)")  # fmt: skip
             b.add_argument("--num-urgent", type=int, default=4, help="U for the UAD row (default 4)")
         else:
             b.add_argument("--seeds", type=int, default=3, help="observations and noises averaged (default 3)")

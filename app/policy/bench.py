@@ -3,7 +3,14 @@
 Both run the tiny pi0.5 by default (built in a temporary directory through the same save and
 load path as a real checkpoint) or any checkpoint given with --checkpoint/--tokenizer;
 ``--full-size`` builds the full pi0.5 architecture with random weights directly on the
-configured device (meant for a GPU).
+configured device (a GPU; on a CPU in bfloat16 it is slow but enough for a per-step ratio).
+
+`bench inference` runs the modes interleaved (one chunk of each in turn, ``repeats`` rounds), so a
+drift in the machine's load hits them alike. Per mode: T_VLM, T_D (the mean expert-step window,
+as the timeline bounds it: from the previous step stamp, or the urgent release, to the step's own
+stamp), the time to urgent release and to the full chunk, the expert passes counted by a forward
+hook on the action expert's output (UAD must make exactly N: the paper's "no extra model calls"), and the
+per-token-time overhead: T_D of the mode minus T_D of vanilla N, in ms per expert step.
 """
 
 from __future__ import annotations
@@ -21,6 +28,10 @@ import torch
 from app.config import Config
 from app.policy.loading import LoadedPolicy, apply_torch_threads, load_policy
 from app.policy.uad import ChunkTimes, UADSchedule, sample_chunk
+from app.runtime.timeline import ChunkTiming, expert_step_windows
+
+FULL_SIZE_REPEATS = 2  # a full-size chunk takes many seconds on a CPU
+TINY_REPEATS = 20
 
 
 def bench_policy(cfg: Config, checkpoint: str | None, tokenizer: str | None, full_size: bool) -> LoadedPolicy:
@@ -94,6 +105,28 @@ def _timed_chunk(loaded: LoadedPolicy, obs: dict, schedule: UADSchedule, noise: 
     return times
 
 
+class ExpertPassCounter:
+    """Counts action-expert passes with a forward hook on its output projection, which every expert pass
+    ends in (LeRobot calls the Gemma expert's ``forward`` directly, which bypasses hooks on it)."""
+
+    def __init__(self, policy):
+        self.count = 0
+        self._handle = policy.model.action_out_proj.register_forward_hook(self._hook)
+
+    def _hook(self, *_):
+        self.count += 1
+
+    def close(self) -> None:
+        self._handle.remove()
+
+
+def mean_step_ms(t: ChunkTimes) -> float:
+    timing = ChunkTiming(0, t.start_ns, t.prefix_done_ns, t.urgent_release_ns, t.tail_release_ns, 0,
+                         list(t.step_done_ns))  # fmt: skip
+    windows = expert_step_windows(timing)
+    return sum(b - a for a, b in windows) / len(windows) / 1e6
+
+
 def run_inference_bench(cfg: Config, loaded: LoadedPolicy, repeats: int, num_urgent: int) -> dict:
     policy_cfg = loaded.policy.config
     device = next(loaded.policy.parameters()).device
@@ -107,23 +140,38 @@ def run_inference_bench(cfg: Config, loaded: LoadedPolicy, repeats: int, num_urg
     noise = torch.randn(1, policy_cfg.chunk_size, policy_cfg.max_action_dim, device=device)
     for schedule in schedules.values():  # warm-up, left out as in the paper
         _timed_chunk(loaded, obs, schedule, noise)
+    figures = {name: {"vlm": [], "step": [], "urgent": [], "full": [], "passes": []} for name in schedules}
+    counter = ExpertPassCounter(loaded.policy)
+    try:
+        for _ in range(repeats):  # interleaved: one chunk of each mode per round
+            for name, schedule in schedules.items():
+                before = counter.count
+                t = _timed_chunk(loaded, obs, schedule, noise)
+                f = figures[name]
+                f["passes"].append(counter.count - before)
+                f["vlm"].append((t.prefix_done_ns - t.start_ns) / 1e6)
+                f["step"].append(mean_step_ms(t))
+                f["urgent"].append((t.urgent_release_ns - t.start_ns) / 1e6)
+                f["full"].append((t.tail_release_ns - t.start_ns) / 1e6)
+    finally:
+        counter.close()
+    reference = statistics.median(figures[f"vanilla N={n}"]["step"])
     rows = []
     for name, schedule in schedules.items():
-        vlm, step, urgent, full = [], [], [], []
-        for _ in range(repeats):
-            t = _timed_chunk(loaded, obs, schedule, noise)
-            vlm.append((t.prefix_done_ns - t.start_ns) / 1e6)
-            steps = np.diff([t.prefix_done_ns, *t.step_done_ns]) / 1e6
-            step.append(float(np.mean(steps)))
-            urgent.append((t.urgent_release_ns - t.start_ns) / 1e6)
-            full.append((t.tail_release_ns - t.start_ns) / 1e6)
+        f = figures[name]
+        t_d = statistics.median(f["step"])
         rows.append(
             {
                 "mode": name,
-                "t_vlm_ms": statistics.median(vlm),
-                "t_d_ms": statistics.median(step),
-                "urgent_release_ms": statistics.median(urgent),
-                "full_chunk_ms": statistics.median(full),
+                "num_steps": schedule.num_steps,
+                "t_vlm_ms": statistics.median(f["vlm"]),
+                "t_d_ms": t_d,
+                "urgent_release_ms": statistics.median(f["urgent"]),
+                "full_chunk_ms": statistics.median(f["full"]),
+                "expert_passes": max(f["passes"]),
+                "expert_passes_as_expected": all(p == schedule.num_steps for p in f["passes"]),
+                "step_overhead_ms": t_d - reference,
+                "step_ratio": t_d / reference if reference > 0 else None,
             }
         )
     return {
@@ -131,6 +179,7 @@ def run_inference_bench(cfg: Config, loaded: LoadedPolicy, repeats: int, num_urg
         "dtype": str(next(loaded.policy.parameters()).dtype),
         "checkpoint": str(loaded.checkpoint_dir),
         "repeats": repeats,
+        "interleaved": True,
         "modes": rows,
     }
 
@@ -182,12 +231,19 @@ def print_inference(result: dict) -> None:
         f"bench inference on {result['device']} ({result['dtype']}), {result['checkpoint']}, "
         f"median of {result['repeats']}"
     )
-    print(f"{'mode':<24}{'T_VLM ms':>10}{'T_D ms':>9}{'urgent ms':>11}{'full ms':>10}")
+    print(f"{'mode':<24}{'T_VLM ms':>10}{'T_D ms':>9}{'urgent ms':>11}{'full ms':>10}{'passes':>8}"
+          f"{'step +ms':>10}{'step ratio':>12}")  # fmt: skip
     for r in result["modes"]:
+        passes = f"{r['expert_passes']}" + ("" if r["expert_passes_as_expected"] else "!")
         print(
             f"{r['mode']:<24}{r['t_vlm_ms']:>10.2f}{r['t_d_ms']:>9.2f}{r['urgent_release_ms']:>11.2f}"
-            f"{r['full_chunk_ms']:>10.2f}"
+            f"{r['full_chunk_ms']:>10.2f}{passes:>8}{r['step_overhead_ms']:>+10.3f}{r['step_ratio']:>12.3f}"
         )
+    uad = result["modes"][-1]
+    print(f"expert passes: UAD {uad['expert_passes']} for N={uad['num_steps']} "
+          f"({'no extra model calls' if uad['expert_passes_as_expected'] else 'EXTRA MODEL CALLS'}); "
+          f"per-token-time overhead {uad['step_overhead_ms']:+.3f} ms per expert step "
+          f"({uad['step_ratio']:.3f}x vanilla's T_D), modes interleaved")  # fmt: skip
 
 
 def print_fidelity(result: dict) -> None:
@@ -212,7 +268,8 @@ def print_fidelity(result: dict) -> None:
 def main_bench(args, cfg: Config) -> int:
     loaded = bench_policy(cfg, args.checkpoint, args.tokenizer, args.full_size)
     if args.bench == "inference":
-        result = run_inference_bench(cfg, loaded, args.repeats, args.num_urgent)
+        repeats = args.repeats or (FULL_SIZE_REPEATS if args.full_size else TINY_REPEATS)
+        result = run_inference_bench(cfg, loaded, repeats, args.num_urgent)
         print(json.dumps(result, indent=2)) if args.json else print_inference(result)
     else:
         result = run_fidelity_bench(cfg, loaded, args.seeds)

@@ -166,6 +166,11 @@ def main_latency_bench(args, cfg: Config) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
+    print_latency(result)
+    return 0
+
+
+def print_latency(result: dict) -> None:
     print(f"bench latency: {result['policy']} policy, {result['seconds_per_mode']:.0f} s per mode on the mock")
     print(f"{'mode':<9}{'U':>3}{'AAL ms':>9}{'model ms':>10}{'ratio':>7}{'tick ms':>9}{'DBL ms':>8}{'speedup':>9}"
           f"{'stops/ch':>10}{'jerk rad2/s6':>14}{'v(U) ratio':>12}")  # fmt: skip
@@ -184,4 +189,3 @@ def main_latency_bench(args, cfg: Config) -> int:
     for t in result["targets"]:
         print(f"  {'met    ' if t['met'] else 'NOT met'}  {t['target']}: {t['figures']}")
     print(f"  {'met    ' if s['p99_ms'] - s['period_target_ms'] <= 1.0 else 'NOT met'}  servo error p99 <= 1 ms")
-    return 0

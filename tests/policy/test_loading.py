@@ -101,6 +101,10 @@ def test_cli_make_tiny_policy_and_bench(tmp_path):
     assert bench.returncode == 0, bench.stderr
     result = json.loads(bench.stdout)
     assert [r["mode"].split()[0] for r in result["modes"]] == ["vanilla", "vanilla", "uad"]
+    # the hook counts N expert passes for vanilla N and for UAD (no extra model calls), 1 for N=1
+    assert [r["expert_passes"] for r in result["modes"]] == [10, 1, 10]
+    assert all(r["expert_passes_as_expected"] for r in result["modes"]) and result["interleaved"]
+    assert result["modes"][0]["step_overhead_ms"] == 0 and result["modes"][0]["step_ratio"] == 1
     missing = subprocess.run(
         [*run, "bench", "inference", "--checkpoint", str(tmp_path / "nope")], capture_output=True, text=True
     )
