@@ -4,7 +4,10 @@ Success rate: successes over labelled success/failure episodes (discards and unl
 not count), with its Wilson 95% interval. AAL and DBL: means over episodes with episode-bootstrap
 95% intervals (8,000 resamples, percentile), leaving out warm-up episodes as the paper does;
 success rates count every labelled episode. Speedup and the change in success rate are against a
-reference mode.
+reference mode. Smoothness per mode (episodes recorded before it existed count as missing): stops
+of the commanded motion per chunk (inside chunks and at chunk boundaries together) and the mean
+squared jerk of the commanded joints, means over the timed episodes; the tick delay (availability
+to the start tick) beside AAL.
 """
 
 from __future__ import annotations
@@ -59,6 +62,9 @@ class Row:
     network_ms: float = math.nan  # remote inference: the link's share per chunk
     speedup: float = math.nan
     success_change: float = math.nan
+    tick_delay_ms: float = math.nan
+    stops_per_chunk: float = math.nan
+    jerk_rad2_s6: float = math.nan
 
 
 def _row(task: str, mode: str, records: list[dict]) -> Row:
@@ -68,6 +74,8 @@ def _row(task: str, mode: str, records: list[dict]) -> Row:
     aal = [r["aal_ms"] for r in timed]
     dbl = [r["dbl_ms"] for r in timed]
     net = [r["network_ms"] for r in timed if r.get("network_ms")]
+    smooth = [r for r in timed if "mean_sq_jerk_rad2_s6" in r]
+    stops = [(r["stops_inside_chunks"] + r["stops_at_chunk_boundaries"]) / max(1, r["chunks"]) for r in smooth]
     return Row(
         task=task, mode=mode, labelled=len(labelled), successes=successes,
         success_rate=successes / len(labelled) if labelled else math.nan,
@@ -75,6 +83,9 @@ def _row(task: str, mode: str, records: list[dict]) -> Row:
         aal_ms=float(np.mean(aal)) if aal else math.nan, aal_ci=bootstrap_mean_interval(aal),
         dbl_ms=float(np.mean(dbl)) if dbl else math.nan, dbl_ci=bootstrap_mean_interval(dbl),
         network_ms=float(np.mean(net)) if net else math.nan,
+        tick_delay_ms=float(np.mean([r["tick_delay_ms"] for r in smooth])) if smooth else math.nan,
+        stops_per_chunk=float(np.mean(stops)) if smooth else math.nan,
+        jerk_rad2_s6=float(np.mean([r["mean_sq_jerk_rad2_s6"] for r in smooth])) if smooth else math.nan,
     )  # fmt: skip
 
 
@@ -106,7 +117,7 @@ def _ci(ci: tuple[float, float], pct: bool = False) -> str:
 
 
 HEADER = ["task", "mode", "n", "success", "success 95% CI", "AAL ms", "AAL 95% CI", "DBL ms", "DBL 95% CI",
-          "link ms", "speedup", "success change"]  # fmt: skip
+          "link ms", "speedup", "success change", "tick ms", "stops/chunk", "jerk rad2/s6"]  # fmt: skip
 
 
 def _cells(r: Row) -> list[str]:
@@ -116,7 +127,8 @@ def _cells(r: Row) -> list[str]:
     change = "-" if math.isnan(r.success_change) else f"{100 * r.success_change:+.0f} pt"
     return [r.task, r.mode, str(r.labelled), _pct(r.success_rate), _ci(r.success_ci, pct=True), num(r.aal_ms),
             _ci(r.aal_ci), num(r.dbl_ms), _ci(r.dbl_ci), num(r.network_ms), num(r.speedup, "{:.2f}x"),
-            change]  # fmt: skip
+            change, num(r.tick_delay_ms, "{:.2f}"), num(r.stops_per_chunk, "{:.2f}"),
+            num(r.jerk_rad2_s6, "{:.3g}")]  # fmt: skip
 
 
 def as_table(rows: list[Row]) -> str:
@@ -139,10 +151,11 @@ def as_csv(rows: list[Row]) -> str:
     w = csv.writer(out)
     w.writerow(["task", "mode", "labelled", "successes", "success_rate", "success_lo", "success_hi", "latency_episodes",
                 "aal_ms", "aal_lo", "aal_hi", "dbl_ms", "dbl_lo", "dbl_hi", "network_ms", "speedup",
-                "success_change"])  # fmt: skip
+                "success_change", "tick_delay_ms", "stops_per_chunk", "mean_sq_jerk_rad2_s6"])  # fmt: skip
     for r in rows:
         w.writerow([r.task, r.mode, r.labelled, r.successes, r.success_rate, *r.success_ci, r.latency_episodes,
-                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.network_ms, r.speedup, r.success_change])  # fmt: skip
+                    r.aal_ms, *r.aal_ci, r.dbl_ms, *r.dbl_ci, r.network_ms, r.speedup, r.success_change,
+                    r.tick_delay_ms, r.stops_per_chunk, r.jerk_rad2_s6])  # fmt: skip
     return out.getvalue()
 
 

@@ -84,3 +84,16 @@ def test_a_torn_last_line_is_the_lost_episode_not_an_error(tmp_path):
     with open(run.path / "episodes.jsonl", "a") as f:
         f.write('{"task": "button", "ind')
     assert [r["index"] for r in run.episodes()] == [0]
+
+
+def test_smoothness_columns_from_episodes_that_have_them(tmp_path):
+    new = [dict(rec("button", "uad", i, "success", 15.0), chunks=10, stops_inside_chunks=i,
+                stops_at_chunk_boundaries=10, mean_sq_jerk_rad2_s6=2.0 * (i + 1), tick_delay_ms=4.0)
+           for i in range(3)]  # fmt: skip
+    old = [rec("button", "vanilla", i, "success", 34.0) for i in range(3)]  # recorded before the fields existed
+    rows = {(r.task, r.mode): r for r in build_report([make_run(tmp_path, "u", new), make_run(tmp_path, "v", old)])}
+    u, v = rows[("button", "uad")], rows[("button", "vanilla")]
+    assert u.stops_per_chunk == pytest.approx(np.mean([1.0, 1.1, 1.2]))
+    assert u.jerk_rad2_s6 == pytest.approx(4.0) and u.tick_delay_ms == pytest.approx(4.0)
+    assert math.isnan(v.stops_per_chunk) and math.isnan(v.jerk_rad2_s6)
+    assert as_csv(list(rows.values())).splitlines()[0].endswith("tick_delay_ms,stops_per_chunk,mean_sq_jerk_rad2_s6")
