@@ -300,6 +300,7 @@ class RemoteConfig:
 class LoggingConfig:
     run_dir: str = "runs"
     rerun: bool = True
+    camera_rate_hz: float = field(default=10.0, metadata=_check(0.0, 120.0, lo_open=True))
 
 
 @dataclass(frozen=True)

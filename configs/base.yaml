@@ -118,3 +118,4 @@ remote:                        # remote inference: `nova-uad serve` on a GPU hos
 logging:
   run_dir: runs                # episode records and Rerun recordings go under here
   rerun: true                  # write one .rrd per episode
+  camera_rate_hz: 10           # camera frames in the recording: each camera's newest frame, at most this often

@@ -26,7 +26,7 @@ import pinocchio as pin
 from app.config import Config, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
-from app.logging.recorder import EpisodeRecorder
+from app.logging.recorder import EpisodeRecorder, action_names
 from app.policy.engine import InferenceError
 from app.runtime.controller_process import ControllerProcess, connect_and_enable
 from app.runtime.gripper_worker import GripperWorker
@@ -191,7 +191,11 @@ class EpisodeRunner:
         recorder = None
         if cfg.logging.rerun:
             path = self.run_dir / f"episode-{episode_id}.rrd"
-            recorder = EpisodeRecorder(path, episode_id, [c.name for c in cfg.cameras], start_ns)
+            layout = cfg.policy.features.action_layout
+            recorder = EpisodeRecorder(path, episode_id, [c.name for c in cfg.cameras], start_ns,
+                                       names=action_names(layout, cfg.policy.features.action_dim),
+                                       kinematics=hw.kinematics)  # fmt: skip
+            recorder.sample(hw.cameras, hw.gripper, cfg.logging.camera_rate_hz)
             params = json.dumps(self.parameters, indent=2)
             recorder.parameters(
                 f"# {cfg.uad.mode}\n```json\n{params}\n```\n\ninstruction: {self.instruction}\n\n"
@@ -258,7 +262,7 @@ class EpisodeRunner:
                     if loop.need_chunk.is_set():  # observe at the moment the chunk is due, not before
                         _sleep_until_ns(loop.need_since_ns)
                     try:
-                        obs, q_measured, frames = build_observation(cfg, hw, self.instruction)
+                        obs, q_measured, _ = build_observation(cfg, hw, self.instruction)
                         q_ref = loop.chunk_reference(q_measured)
                     except (CameraStalled, StaleFeedbackError, ConnectionError) as exc:
                         loop.request_stop(f"observation: {exc}", fault=True)
@@ -279,9 +283,6 @@ class EpisodeRunner:
                     if cfg.uad.mode != "rtc" or not timings:
                         loop.offer_chunk(handle, q_ref, request_ns)
                         self._last_offered = handle.chunk_id
-                    if recorder is not None:
-                        for name, (frame, stamp) in frames.items():
-                            recorder.frame(name, frame, stamp)
                 if on_status is not None:
                     warning = f"{recorder.dropped} log records dropped" if recorder and recorder.dropped else None
                     on_status(len(timings), len(loop.executed), running_aal, warning)
@@ -297,7 +298,7 @@ class EpisodeRunner:
                                   loop.action_period_ns)  # fmt: skip
         if recorder is not None:
             for chunk, timing in zip(figures.chunks, timings):
-                recorder.latency(timing.tail_release_ns, chunk.aal_ms, chunk.dbl_ms, chunk.wait_ms)
+                recorder.latency(timing.tail_release_ns, chunk.aal_ms, chunk.dbl_ms, chunk.wait_ms, chunk.tick_delay_ms)
             recorder.event(time.monotonic_ns(), f"stop: {loop.stop_reason}", "WARN" if loop.faulted else "INFO")
             recorder.close()
         periods = np.diff(np.asarray(loop.tick_ns)) / 1e6 if len(loop.tick_ns) > 2 else np.zeros(1)
@@ -355,10 +356,10 @@ class EpisodeRunner:
         actions, _ = handle.snapshot()
         u, t = handle.num_urgent, handle.times
         if u:
-            recorder.actions(t.urgent_release_ns, "urgent", actions[:u], 0)
-        recorder.actions(t.tail_release_ns, "tail", actions[u:], u)
+            recorder.actions(t.urgent_release_ns, "urgent", actions[:u])
+        recorder.actions(t.tail_release_ns, "tail", actions[u:])
         if handle.ghost is not None:
-            recorder.actions(t.tail_release_ns, "ghost", handle.ghost, 0)
+            recorder.actions(t.tail_release_ns, "ghost", handle.ghost)
 
 
 def _sleep_until_ns(t_ns: int) -> None:
