@@ -128,3 +128,24 @@ def test_tune_key_names_the_device_model_threads_and_sampler_version():
     assert base != tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 4, "abc")
     assert base != tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 2, "abd")
     assert len(tu.sampler_version()) == 12 and tu.device_model("cpu")
+
+
+def test_summary_reports_tail_blocking_and_warns_above_the_rule():
+    from types import SimpleNamespace
+
+    from app.runtime.session import summarize
+
+    def summary(blocking):
+        result = SimpleNamespace(
+            episode_id="e", mode="uad", parameters={"num_urgent": 2}, chunks=3, executed_actions=30, duration_s=2.0,
+            aal_ms=20.0, dbl_ms=30.0, wait_ms=600.0, network_ms=0.0, tick_delay_ms=4.0, stops_inside_chunks=0,
+            stops_at_chunk_boundaries=3, mean_sq_jerk_rad2_s6=1e3, tail_blocking_ms=blocking,
+            servo_period_ms={"p50": 8.0, "p99": 8.5, "max": 9.0}, stop_reason="time limit", stopped_at_rest=True,
+            controller={"process": True, "realtime": "SCHED_FIFO", "cpu_percent": 5.0, "overruns": 0}, recording=None,
+        )  # fmt: skip
+        lines = []
+        summarize(result, lines.append)
+        return "\n".join(lines)
+
+    assert "mean tail blocking 0.100 ms" in summary(0.1) and "warning" not in summary(0.1)
+    assert "warning: tail blocking above the 0.2 ms rule: U=2" in summary(80.0)
