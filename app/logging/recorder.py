@@ -67,8 +67,9 @@ def blueprint(camera_names: list[str]) -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Vertical(
                 *[rrb.Spatial2DView(origin=f"cameras/{n}", name=n) for n in camera_names],
-                rrb.Spatial3DView(origin="tool", name="tool path: measured and commanded (m)",
-                                  time_ranges=[whole_episode]),  # fmt: skip
+                rrb.Spatial3DView(
+                    origin="tool", name="tool path: measured and commanded (m)", time_ranges=[whole_episode]
+                ),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="actions/executed", name="executed actions (at their start tick)"),
@@ -200,9 +201,10 @@ class EpisodeRecorder:
         elif kind == "executed":
             _, _, action, label = item
             for d, v in enumerate(action):
-                rec.log(f"actions/executed/{self._name(d)}", rr.Scalars(float(v)))
-                if self._name(d).startswith("gripper"):
-                    rec.log(f"gripper/target{self._name(d)[len('gripper'):]}", rr.Scalars(float(v)))
+                name = self._name(d)
+                rec.log(f"actions/executed/{name}", rr.Scalars(float(v)))
+                if name.startswith("gripper"):
+                    rec.log(f"gripper/target{name.removeprefix('gripper')}", rr.Scalars(float(v)))
             rec.log("actions/executed/kind", rr.TextLog(label))
         elif kind == "gripper":
             rec.log("gripper/measured", rr.Scalars(item[2]))

@@ -303,8 +303,10 @@ class EpisodeRunner:
             recorder.close()
         periods = np.diff(np.asarray(loop.tick_ns)) / 1e6 if len(loop.tick_ns) > 2 else np.zeros(1)
         motion = smoothness(loop.tick_ns, loop.tick_q_command, loop.executed, cfg.robot.servo_period_s, t_act)
-        speeds_at = [speeds_at_action_start(loop.tick_ns, loop.tick_q_command, loop.executed, i,
-                                            cfg.robot.servo_period_s) for i in range(cfg.policy.executed_actions)]
+        speeds_at = [
+            speeds_at_action_start(loop.tick_ns, loop.tick_q_command, loop.executed, i, cfg.robot.servo_period_s)
+            for i in range(cfg.policy.executed_actions)
+        ]
         result = EpisodeResult(
             episode_id=episode_id, mode=cfg.uad.mode, parameters=self.parameters, started_at=started_at,
             duration_s=(time.monotonic_ns() - start_ns) / 1e9, chunks=len(timings),

@@ -188,8 +188,10 @@ def summarize(result, out=print) -> None:
         out(f"  mean tail blocking {result.tail_blocking_ms:.3f} ms per chunk")
         if result.tail_blocking_ms > BLOCKING_THRESHOLD_MS:
             u = result.parameters.get("num_urgent")
-            out(f"  warning: tail blocking above the {BLOCKING_THRESHOLD_MS} ms rule: U={u} no longer hides the "
-                "tail on this machine's load (nova-uad tune-u, or --set uad.num_urgent=...)")
+            out(
+                f"  warning: tail blocking above the {BLOCKING_THRESHOLD_MS} ms rule: U={u} no longer hides the "
+                "tail on this machine's load (nova-uad tune-u, or --set uad.num_urgent=...)"
+            )
     out(f"  servo period p50 {result.servo_period_ms['p50']:.2f} ms  p99 {result.servo_period_ms['p99']:.2f} ms  "
         f"max {result.servo_period_ms['max']:.2f} ms")  # fmt: skip
     c = result.controller
