@@ -24,8 +24,11 @@ The Appendix-B model these are checked against (Eq. 10 and 11 of the paper):
   vanilla  AAL = (T_VLM + N T_D) / S                                   (Eq. 10)
   UAER     AAL = (T_VLM + K T_D + max((N - K) T_D - U T_act, 0)) / S   (Eq. 11)
 
-Actions without servo-loop times (due_ns == 0, e.g. scripted tests) fall back to a reconstructed
-due time: the first action is due at the start, each next one T_act after the previous started.
+a_j is taken from the chunk's final timing (urgent release for j < its U, else tail release): the
+servo loop stamps an action's availability from the chunk handle as it was when the chunk was
+offered, and a remote chunk learns its U only with its first part. Actions without servo-loop
+times (due_ns == 0, e.g. scripted tests) fall back to a reconstructed due time: the first action
+is due at the start, each next one T_act after the previous started.
 """
 
 from __future__ import annotations
@@ -86,13 +89,21 @@ class EpisodeFigures:
     tail_blocking_ms: float = 0.0  # mean over chunks with urgent actions
 
 
-def due_times(executed: list[ExecutedAction], start_ns: int, action_period_ns: int) -> list[int]:
+def availability(action: ExecutedAction, chunks: dict[int, ChunkTiming]) -> int:
+    """a_j: its chunk's release of the part it belongs to; the servo loop's stamp for an unknown chunk."""
+    chunk = chunks.get(action.chunk_id)
+    if chunk is None:
+        return action.available_ns
+    return chunk.urgent_release_ns if action.index < chunk.num_urgent else chunk.tail_release_ns
+
+
+def due_times(executed: list[ExecutedAction], start_ns: int, action_period_ns: int, available: list[int]) -> list[int]:
     """d_j: the servo loop's own due time where it recorded one, else reconstructed from the previous start."""
     due, out = start_ns, []
-    for action in executed:
+    for action, a in zip(executed, available):
         d = action.due_ns or due
         out.append(d)
-        started = action.start_ns or max(d, action.available_ns)
+        started = action.start_ns or max(d, a)
         due = started + action_period_ns
     return out
 
@@ -118,8 +129,10 @@ def _overlap(a0: int, a1: int, b0: int, b1: int) -> int:
 def compute_figures(
     executed: list[ExecutedAction], chunks: list[ChunkTiming], start_ns: int, action_period_ns: int
 ) -> EpisodeFigures:
-    due = due_times(executed, start_ns, action_period_ns)
-    waits = [(d, max(d, a.available_ns)) for d, a in zip(due, executed)]
+    by_id = {c.chunk_id: c for c in chunks}
+    available = [availability(a, by_id) for a in executed]
+    due = due_times(executed, start_ns, action_period_ns, available)
+    waits = [(d, max(d, a)) for d, a in zip(due, available)]
     ticks = [(a.chunk_id, a.start_ns - w1) for (_, w1), a in zip(waits, executed) if a.start_ns]
     per_chunk = []
     for chunk in chunks:
@@ -130,7 +143,7 @@ def compute_figures(
         total_wait = sum(w1 - w0 for w0, w1 in mine)
         my_ticks = [t for c, t in ticks if c == chunk.chunk_id]
         tail_wait = sum(w1 - w0 for (w0, w1), a in zip(waits, executed)
-                        if a.chunk_id == chunk.chunk_id and a.kind == "tail")  # fmt: skip
+                        if a.chunk_id == chunk.chunk_id and a.index >= chunk.num_urgent)  # fmt: skip
         per_chunk.append(
             ChunkFigures(
                 chunk_id=chunk.chunk_id,

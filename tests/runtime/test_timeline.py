@@ -149,3 +149,14 @@ def test_summary_reports_tail_blocking_and_warns_above_the_rule():
 
     assert "mean tail blocking 0.100 ms" in summary(0.1) and "warning" not in summary(0.1)
     assert "warning: tail blocking above the 0.2 ms rule: U=2" in summary(80.0)
+
+
+def test_availability_from_the_chunks_final_timing():
+    # a remote chunk learns U with its first part: the servo loop stamped action 0 with the tail release
+    # still unset (0); the chunk's final timing says it was an urgent action released at 40 ms
+    chunk = ChunkTiming(0, 0, 30 * MS, 40 * MS, 80 * MS, 3, [])
+    executed = [ExecutedAction(0, 0, 0, "tail", due_ns=1, start_ns=40 * MS),
+                ExecutedAction(0, 1, 80 * MS, "tail", due_ns=90 * MS, start_ns=90 * MS)]  # fmt: skip
+    fig = compute_figures(executed, [chunk], 0, T_ACT)
+    assert fig.aal_ms == pytest.approx((40 - 1e-6) / 2)
+    assert fig.tail_blocking_ms == 0
