@@ -27,11 +27,12 @@ from app.config import Config, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
 from app.errors import StopSignal
-from app.logging.recorder import EpisodeRecorder
+from app.logging.recorder import EpisodeRecorder, action_names
 from app.policy.engine import InferenceError
 from app.runtime.controller_process import ControllerProcess, connect_and_enable
 from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop, joint_logger
+from app.runtime.smoothness import smoothness, speeds_at_action_start
 from app.runtime.timeline import ChunkTiming, compute_figures
 from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
@@ -64,6 +65,13 @@ class EpisodeResult:
     dropped_log_records: int
     network_ms: float
     per_chunk: list = field(default_factory=list)
+    tick_delay_ms: float = 0.0  # availability (or due) to start tick, beside AAL, never part of it
+    tail_blocking_ms: float = 0.0  # mean per UAD chunk; above 0.2 ms the tuned U no longer fits
+    stops_inside_chunks: int = 0
+    stops_at_chunk_boundaries: int = 0
+    mean_sq_jerk_rad2_s6: float = 0.0  # commanded joints, over the time in motion
+    time_in_motion_s: float = 0.0
+    speed_at_action_start_rad_s: list = field(default_factory=list)  # per action index, median over chunks
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self))
@@ -184,7 +192,11 @@ class EpisodeRunner:
         recorder = None
         if cfg.logging.rerun:
             path = self.run_dir / f"episode-{episode_id}.rrd"
-            recorder = EpisodeRecorder(path, episode_id, [c.name for c in cfg.cameras], start_ns)
+            layout = cfg.policy.features.action_layout
+            recorder = EpisodeRecorder(path, episode_id, [c.name for c in cfg.cameras], start_ns,
+                                       names=action_names(layout, cfg.policy.features.action_dim),
+                                       kinematics=hw.kinematics)  # fmt: skip
+            recorder.sample(hw.cameras, hw.gripper, cfg.logging.camera_rate_hz)
             params = json.dumps(self.parameters, indent=2)
             recorder.parameters(
                 f"# {cfg.uad.mode}\n```json\n{params}\n```\n\ninstruction: {self.instruction}\n\n"
@@ -252,7 +264,7 @@ class EpisodeRunner:
                     if loop.need_chunk.is_set():  # observe at the moment the chunk is due, not before
                         _sleep_until_ns(loop.need_since_ns)
                     try:
-                        obs, q_measured, frames = build_observation(cfg, hw, self.instruction)
+                        obs, q_measured, _ = build_observation(cfg, hw, self.instruction)
                         q_ref = loop.chunk_reference(q_measured)
                     except (CameraStalled, StaleFeedbackError, ConnectionError) as exc:
                         loop.request_stop(f"observation: {exc}", fault=True)
@@ -273,9 +285,6 @@ class EpisodeRunner:
                     if cfg.uad.mode != "rtc" or not timings:
                         loop.offer_chunk(handle, q_ref, request_ns)
                         self._last_offered = handle.chunk_id
-                    if recorder is not None:
-                        for name, (frame, stamp) in frames.items():
-                            recorder.frame(name, frame, stamp)
                 if on_status is not None:
                     warning = f"{recorder.dropped} log records dropped" if recorder and recorder.dropped else None
                     on_status(len(timings), len(loop.executed), running_aal, warning)
@@ -294,10 +303,15 @@ class EpisodeRunner:
                                   loop.action_period_ns)  # fmt: skip
         if recorder is not None:
             for chunk, timing in zip(figures.chunks, timings):
-                recorder.latency(timing.tail_release_ns, chunk.aal_ms, chunk.dbl_ms, chunk.wait_ms)
+                recorder.latency(timing.tail_release_ns, chunk.aal_ms, chunk.dbl_ms, chunk.wait_ms, chunk.tick_delay_ms)
             recorder.event(time.monotonic_ns(), f"stop: {loop.stop_reason}", "WARN" if loop.faulted else "INFO")
             recorder.close()
         periods = np.diff(np.asarray(loop.tick_ns)) / 1e6 if len(loop.tick_ns) > 2 else np.zeros(1)
+        motion = smoothness(loop.tick_ns, loop.tick_q_command, loop.executed, cfg.robot.servo_period_s, t_act)
+        speeds_at = [
+            speeds_at_action_start(loop.tick_ns, loop.tick_q_command, loop.executed, i, cfg.robot.servo_period_s)
+            for i in range(cfg.policy.executed_actions)
+        ]
         result = EpisodeResult(
             episode_id=episode_id, mode=cfg.uad.mode, parameters=self.parameters, started_at=started_at,
             duration_s=(time.monotonic_ns() - start_ns) / 1e9, chunks=len(timings),
@@ -310,6 +324,10 @@ class EpisodeRunner:
             controller=self._controller_figures(loop),
             dropped_log_records=recorder.dropped if recorder else 0, network_ms=figures.network_ms,
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
+            tick_delay_ms=figures.tick_delay_ms, tail_blocking_ms=figures.tail_blocking_ms,
+            stops_inside_chunks=motion.stops_inside_chunks, stops_at_chunk_boundaries=motion.stops_at_boundaries,
+            mean_sq_jerk_rad2_s6=motion.mean_sq_jerk_rad2_s6, time_in_motion_s=motion.time_in_motion_s,
+            speed_at_action_start_rad_s=[float(np.median(v)) if v else 0.0 for v in speeds_at],
         )  # fmt: skip
         (self.run_dir / f"episode-{episode_id}.json").write_text(result.to_json() + "\n")
         if ended_by is not None:
@@ -349,10 +367,10 @@ class EpisodeRunner:
         actions, _ = handle.snapshot()
         u, t = handle.num_urgent, handle.times
         if u:
-            recorder.actions(t.urgent_release_ns, "urgent", actions[:u], 0)
-        recorder.actions(t.tail_release_ns, "tail", actions[u:], u)
+            recorder.actions(t.urgent_release_ns, "urgent", actions[:u])
+        recorder.actions(t.tail_release_ns, "tail", actions[u:])
         if handle.ghost is not None:
-            recorder.actions(t.tail_release_ns, "ghost", handle.ghost, 0)
+            recorder.actions(t.tail_release_ns, "ghost", handle.ghost)
 
 
 def _join_braking(loop) -> StopSignal | None:
