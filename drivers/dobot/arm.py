@@ -8,6 +8,7 @@ error, collision and E-stop flags, queue lag); commands go through the dashboard
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,7 @@ class NovaArm:
         )
         self.feedback = FeedbackClient(robot.address, robot.feedback_port, stale_after_s, robot.connect_timeout_s)
         self.last_queue_id = 0
+        self._sent: deque[tuple[int, int]] = deque(maxlen=256)  # (sent ns, queue id) of recent ServoJ
 
     # ------------------------------------------------------------ connection
     def connect(self, first_packet_timeout_s: float = 2.0) -> None:
@@ -115,9 +117,14 @@ class NovaArm:
         return state_from_packet(record, received)
 
     def queue_lag(self) -> int:
-        record, _ = self.feedback.latest()
-        current = int(record["CurrentCommandId"]) if record is not None else 0
-        return max(0, self.last_queue_id - current)
+        """Queued commands not yet executed as of the newest packet: ids sent before that packet arrived
+        minus its CurrentCommandId. Judged at the packet's time, a stalled feedback stream shows no phantom
+        lag (the staleness watchdog reports it instead)."""
+        record, received_ns = self.feedback.latest()
+        if record is None:
+            return 0
+        sent = next((queue_id for sent_ns, queue_id in reversed(self._sent) if sent_ns <= received_ns), None)
+        return max(0, (self.last_queue_id if sent is None else sent) - int(record["CurrentCommandId"]))
 
     # ------------------------------------------------------------ commands
     def enable(self, load_kg: float | None = None, center_m=None) -> None:
@@ -150,15 +157,14 @@ class NovaArm:
         minimum = MIN_SERVO_PERIOD_S[self.robot.firmware]
         if t_s < minimum:
             raise ValueError(f"ServoJ t={t_s} s is below firmware {self.robot.firmware}'s minimum {minimum} s")
-        # Judge the lag only on fresh feedback: with the stream stalled, CurrentCommandId stops moving and
-        # the staleness watchdog, not a phantom lag, has to report it.
-        fresh = self.feedback.age_s() < self.max_queue_lag * t_s
         lag = self.queue_lag()
-        if fresh and lag > self.max_queue_lag:
+        if lag > self.max_queue_lag:
             raise QueueLagError(f"motion queue {lag} commands behind (limit {self.max_queue_lag})")
+        sent_ns = time.monotonic_ns()
         reply = self.motion.request(p.servo_j(q_rad, t_s, aheadtime, gain, self.robot.firmware),
                                     self.robot.servoj_reply_timeout_s)  # fmt: skip
         self.last_queue_id = int(reply.values[0]) if reply.values else self.last_queue_id
+        self._sent.append((sent_ns, self.last_queue_id))
         return self.last_queue_id
 
     def mov_j(self, q_rad, acceleration_pct: int = 20, velocity_pct: int = 20) -> int:
