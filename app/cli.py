@@ -374,6 +374,8 @@ def cmd_label(args: argparse.Namespace) -> int:
     from app.logging.records import RunDir
 
     run = RunDir.open(args.run)
+    for warning in run.warnings:
+        print(warning, file=sys.stderr)
     record = run.set_label(_episode_index(run, args.episode), args.label, args.note)
     print(
         f"episode {record['index']} of {args.run}: {record['label']}"
@@ -387,6 +389,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from app.logging.report import as_csv, as_markdown, as_table, build_report, plot
 
     runs = [RunDir.open(r) for r in args.runs]
+    for warning in (w for run in runs for w in run.warnings):
+        print(warning, file=sys.stderr)
     rows = build_report(runs, args.reference)
     if not rows:
         raise UserError("no episodes in these runs")

@@ -183,6 +183,7 @@ def run_task_command(args) -> int:
     if args.resume:
         run = RunDir.open(args.resume)
         target = _resume_target(args, run)
+        _say_warnings(run, print)
         task = get_task(run.meta["task"])
         cfg = load_config(run.path / "config.yaml")
         mock = run.meta.get("mock", False)
@@ -233,13 +234,12 @@ def run_task_command(args) -> int:
                 say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
             engine, parameters = build_engine(run_cfg, loaded, (0.13, 0.02) if args.sleeping_policy else None, say)
             if run is None:
-                run_id = f"{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}-{task.name}-{cfg.uad.mode}"
                 ckpt = checkpoint_identity(resolve(cfg.policy.checkpoint_dir)) if loaded is not None else None
                 created = datetime.now(UTC).isoformat(timespec="seconds")
                 meta = {"task": task.name, "mode": cfg.uad.mode, "episodes": target, "mock": mock,
                         "checkpoint": ckpt, "code_version": code_version(), "parameters": parameters,
                         "instruction": task.instruction, "created_at": created}  # fmt: skip
-                run = RunDir.create(base, run_id, meta, dump_yaml(cfg))
+                run = RunDir.create_new(base, f"{task.name}-{cfg.uad.mode}", meta, dump_yaml(cfg))
             _episodes(run, run_cfg, task, engine, hw, parameters, target, time_limit, operator)
         except KeyboardInterrupt:
             say("\nstopped by the operator")
@@ -255,6 +255,24 @@ def run_task_command(args) -> int:
     if run is not None:
         say(f"run directory: {run.path}")
     return 128 + signalled.signum if signalled is not None else 0
+
+
+def _say_warnings(run: RunDir, say) -> None:
+    while run.warnings:
+        say(run.warnings.pop(0))
+
+
+def _record(run: RunDir, record: dict, say) -> int:
+    """Append the episode; its index is taken under the run's lock (another session may have resumed the run)."""
+    expected = record["index"]
+    try:
+        index = run.append(record)
+    except UserError as exc:  # a full disk: the arm has stopped already; one line, no traceback
+        raise UserError(f"{exc} (the arm is stopped; free some space, then --resume {run.path})") from None
+    _say_warnings(run, say)
+    if index != expected:
+        say(f"episode {expected} recorded as episode {index} (another session appended to this run)")
+    return index
 
 
 def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, target, time_limit, operator) -> None:
@@ -287,11 +305,11 @@ def _episodes(run: RunDir, cfg: Config, task: Task, engine, hw, parameters, targ
             result = runner.run(time_limit, on_status=status)
         except StopSignal as exc:  # SIGTERM / SIGHUP: the arm has stopped; keep the record, ask nothing
             operator.status("")
-            run.append(_episode_record(task, index, exc.result, None, ""))
+            _record(run, _episode_record(task, index, exc.result, None, ""), say)
             raise
         operator.status("")
         # Recorded now, unlabelled, so that Ctrl-C or end of input at the label prompt loses nothing.
-        run.append(_episode_record(task, index, result, None, ""))
+        index = _record(run, _episode_record(task, index, result, None, ""), say)
         say(f"episode {index}: {result.chunks} chunks, AAL {result.aal_ms:.1f} ms, DBL {result.dbl_ms:.1f} ms; "
             f"stop: {result.stop_reason}")  # fmt: skip
         if result.faulted:
