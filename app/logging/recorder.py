@@ -16,6 +16,7 @@ The file is flushed every second, so a recording stays readable after a crash of
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -28,6 +29,8 @@ import rerun.blueprint as rrb
 
 QUEUE_DEPTH = 256
 FLUSH_EVERY_S = 1.0
+FLUSH_TIMEOUT_S = 5.0
+CLOSE_TIMEOUT_S = 10.0  # for the writer thread to drain the queue
 
 
 def blueprint(camera_names: list[str]) -> rrb.Blueprint:
@@ -145,17 +148,25 @@ class EpisodeRecorder:
             item = self._queue.get()
             if item is None:
                 break
+            if self.error is not None:  # after a failure: drained and discarded, so that close() never waits
+                self.dropped += 1
+                continue
             try:
                 self._write(item)
                 self.written += 1
+                if time.monotonic() - last_flush > FLUSH_EVERY_S:
+                    self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                    last_flush = time.monotonic()
             except Exception as exc:  # a failing disk: reported to the watchdog, never raised into control
                 self.error = f"recording {self.path}: {exc}"
-            if time.monotonic() - last_flush > FLUSH_EVERY_S:
-                self._rec.flush()
-                last_flush = time.monotonic()
 
     def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join(timeout=10)
-        self._rec.flush()
-        self._rec.disconnect()
+        """Returns within about CLOSE_TIMEOUT_S + FLUSH_TIMEOUT_S whatever the writer thread or the disk do."""
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=CLOSE_TIMEOUT_S)
+        self._thread.join(timeout=CLOSE_TIMEOUT_S)
+        try:
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            self._rec.disconnect()
+        except Exception as exc:
+            self.error = self.error or f"recording {self.path}: {exc}"
