@@ -1,4 +1,8 @@
-"""The gripper's own thread: the newest target in a slot, the newest status out; never blocks control."""
+"""The gripper's own thread: the newest target in a slot, the newest status out; never blocks control.
+
+Any exception in the thread ends it with a one-line ``error``, which the servo loop's watchdogs
+turn into a faulted controlled stop.
+"""
 
 from __future__ import annotations
 
@@ -49,6 +53,13 @@ class GripperWorker:
                     continue
                 if status is not None:
                     self.position = status.position
-            except (GripperTimeout, GripperFault, OSError, ConnectionError) as exc:
-                self.error = f"gripper: {exc}"
+            except (GripperTimeout, GripperFault) as exc:
+                self.error = f"gripper: {_first_line(exc)}"
                 return
+            except Exception as exc:  # bus-off, a garbled frame, a driver bug: never a silent death
+                self.error = f"gripper: {type(exc).__name__}: {_first_line(exc)}"
+                return
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).strip().split("\n", 1)[0]

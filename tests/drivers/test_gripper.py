@@ -295,3 +295,55 @@ def test_bad_gripper_config_is_one_line(override, message):
     with pytest.raises(ConfigError, match=message) as err:
         load_config(CONFIG_DIR / "sim.yaml", [override])
     assert "\n" not in str(err.value)
+
+
+class _FailingGripper:
+    """A gripper driver whose every call raises ``exc``."""
+
+    def __init__(self, exc: BaseException):
+        self.exc = exc
+
+    def move(self, position):
+        raise self.exc
+
+    def status(self):
+        raise self.exc
+
+
+def _error_of(worker: GripperWorker, timeout_s: float = 2.0) -> str | None:
+    deadline = time.monotonic() + timeout_s
+    while worker.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return worker.error
+
+
+@pytest.mark.parametrize(
+    ("exc", "reason"),
+    [
+        (can.CanOperationError("bus-off"), "gripper: CanOperationError: bus-off"),
+        (ValueError("short status frame: 3 of 8 bytes\nraw 01 02 03"), "gripper: ValueError: short status frame: 3 of 8 bytes"),
+        (KeyError(0x6064), "gripper: KeyError: 24676"),
+    ],
+)
+def test_any_exception_in_the_gripper_thread_reaches_the_watchdogs(exc, reason):
+    worker = GripperWorker(_FailingGripper(exc)).start()
+    try:
+        assert _error_of(worker) == reason  # one line
+    finally:
+        worker.stop()
+
+
+def test_bus_off_on_the_cia402_node_reaches_the_watchdogs(gripper, sim, monkeypatch):
+    gripper.enable()
+    worker = GripperWorker(gripper).start()
+
+    def bus_off(*_args, **_kwargs):
+        raise can.CanOperationError("Transmit failed: bus-off")
+
+    try:
+        monkeypatch.setattr(gripper.network.bus, "send", bus_off)
+        worker.set_target(0.0)
+        error = _error_of(worker)
+    finally:
+        worker.stop()
+    assert error is not None and "bus-off" in error and "\n" not in error
