@@ -321,7 +321,7 @@ def _error_of(worker: GripperWorker, timeout_s: float = 2.0) -> str | None:
     ("exc", "reason"),
     [
         (can.CanOperationError("bus-off"), "gripper: CanOperationError: bus-off"),
-        (ValueError("short status frame: 3 of 8 bytes\nraw 01 02 03"), "gripper: ValueError: short status frame: 3 of 8 bytes"),
+        (ValueError("short frame: 3 of 8 bytes\nraw 01 02 03"), "gripper: ValueError: short frame: 3 of 8 bytes"),
         (KeyError(0x6064), "gripper: KeyError: 24676"),
     ],
 )
