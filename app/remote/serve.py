@@ -13,11 +13,17 @@ from app.errors import UserError
 
 def serve_command(cfg: Config, args) -> int:
     from app.policy.loading import load_policy
-    from app.remote.server import start_server
+    from app.remote.server import check_serving, start_server
     from app.runtime.session import build_engine
 
     if cfg.policy.remote:
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, remote=None))  # this is the host
+    address = args.bind or cfg.remote.bind
+    token = os.environ.get(cfg.remote.token_env) or None
+    try:
+        check_serving(cfg, address, token)  # before the policy load, which takes minutes on a real checkpoint
+    except UserError as exc:
+        raise UserError(f"serve: {exc}") from None
     loaded = load_policy(cfg.policy)
     engine, parameters = build_engine(cfg, loaded)
     try:
@@ -25,9 +31,9 @@ def serve_command(cfg: Config, args) -> int:
     except (OSError, RuntimeError) as exc:
         engine.close()
         raise UserError(f"serve: {exc}") from None
-    host = (args.bind or cfg.remote.bind).rsplit(":", 1)[0]
-    auth = "token required" if os.environ.get(cfg.remote.token_env) else f"no token (set {cfg.remote.token_env})"
-    tls = "TLS" if cfg.remote.tls_cert else "no TLS"
+    host = address.rsplit(":", 1)[0]
+    auth = "token required" if token else f"no token (set {cfg.remote.token_env})"
+    tls = "TLS" if cfg.remote.tls_cert and cfg.remote.tls_key else "no TLS"
     print(f"serving {cfg.policy.checkpoint_dir} ({parameters['mode']}, U={parameters.get('num_urgent')}) on "
           f"{host}:{port}, {auth}, {tls}", flush=True)  # fmt: skip
     done = threading.Event()

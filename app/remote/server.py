@@ -3,12 +3,18 @@
 One robot session at a time (a second is refused with the reason until the first has been
 silent for ``remote.session_timeout_s``); an optional shared token (``authorization: Bearer``
 metadata) and TLS; messages over ``remote.max_message_bytes`` are refused by gRPC itself. Only
-the declared protobuf fields are read: frames are decoded as JPEG, nothing is evaluated.
+the declared protobuf fields are read: a frame is decoded as JPEG only after its header's size
+was found within its camera's configured size (a small file can declare a huge image), nothing is evaluated.
+
+:func:`check_serving` refuses, in one line, what would serve less safely than it looks: a TLS
+certificate without its key (or the reverse), a non-loopback bind without both TLS and a token, and
+the placeholder token shipped in ``deploy/inference-host/nova-uad.env``.
 """
 
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import os
 import threading
 import time
@@ -20,10 +26,16 @@ import numpy as np
 import torch
 
 from app.config import Config
+from app.errors import UserError
 from app.policy.engine import InferenceError
 from app.remote import uad_pb2, uad_pb2_grpc
 
 SESSION_KEY = "nova-uad-session"
+PLACEHOLDER_TOKEN = "replace-with-a-long-random-token"  # deploy/inference-host/nova-uad.env as shipped
+# JPEG markers with a frame header (ITU-T T.81 table B.1): SOF0..SOF15 except DHT, JPG and DAC
+SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD9)})  # TEM, RSTn, SOI: no length field
+START_OF_SCAN = 0xDA
 
 
 def matrix(array) -> uad_pb2.Matrix:
@@ -36,14 +48,49 @@ def noise_from_seed(seed: int, chunk_size: int, max_action_dim: int) -> torch.Te
     return torch.randn(1, chunk_size, max_action_dim, generator=torch.Generator().manual_seed(int(seed)))
 
 
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's frame header (SOFn), without decoding; ValueError if there is none."""
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG image (no SOI marker)")
+    at = 2
+    while at + 4 <= len(data):
+        if data[at] != 0xFF:
+            raise ValueError(f"not a JPEG image (no marker at byte {at})")
+        marker = data[at + 1]
+        if marker == 0xFF:  # fill byte
+            at += 1
+            continue
+        if marker in STANDALONE_MARKERS:
+            at += 2
+            continue
+        if marker == START_OF_SCAN:
+            break
+        length = int.from_bytes(data[at + 2 : at + 4], "big")
+        if marker in SOF_MARKERS and at + 9 <= len(data):
+            height = int.from_bytes(data[at + 5 : at + 7], "big")
+            width = int.from_bytes(data[at + 7 : at + 9], "big")
+            return width, height
+        at += 2 + length
+    raise ValueError("not a JPEG image (no frame header)")
+
+
 def decode_observation(request: uad_pb2.Observation, cfg: Config) -> dict:
     """The LeRobot observation from the declared fields; raises ValueError on anything else."""
     expected = set(cfg.policy.features.images)
     got = [f.key for f in request.frames]
     if sorted(got) != sorted(expected):
         raise ValueError(f"frames {sorted(got)} do not match the policy's images {sorted(expected)}")
+    cameras = {c.name: c for c in cfg.cameras}
     obs = {}
     for frame in request.frames:
+        cam = cameras[cfg.policy.features.images[frame.key]]
+        try:
+            width, height = jpeg_size(frame.jpeg)
+        except ValueError as exc:
+            raise ValueError(f"frame {frame.key}: {exc}") from None
+        if width > cam.width or height > cam.height:  # decoding would allocate what the header says
+            raise ValueError(f"frame {frame.key}: {width}x{height} JPEG, larger than camera {cam.name}'s configured "
+                             f"{cam.width}x{cam.height}")  # fmt: skip
         image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"frame {frame.key}: not a JPEG image")
@@ -132,6 +179,32 @@ class UADServicer(uad_pb2_grpc.UADInferenceServicer):
             yield part
 
 
+def _is_loopback(address: str) -> bool:
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to, not known to be loopback
+
+
+def check_serving(cfg: Config, address: str, token: str | None) -> None:
+    """Refuse, in one line, settings under which serving would be less safe than it looks."""
+    r = cfg.remote
+    if bool(r.tls_cert) != bool(r.tls_key):
+        have, lack = ("remote.tls_cert", "remote.tls_key") if r.tls_cert else ("remote.tls_key", "remote.tls_cert")
+        raise UserError(f"{have} is set without {lack}: TLS needs both, and serving plaintext instead is refused")
+    if token == PLACEHOLDER_TOKEN:
+        raise UserError(f"{r.token_env} is the placeholder token shipped in deploy/inference-host/nova-uad.env; "
+                        "set a long random one (e.g. `openssl rand -hex 32`) on both hosts")  # fmt: skip
+    if not _is_loopback(address):
+        missing = [what for what, ok in (("TLS (remote.tls_cert and remote.tls_key)", r.tls_cert),
+                                         (f"a token ({r.token_env})", token)) if not ok]  # fmt: skip
+        if missing:
+            raise UserError(f"{address} is not a loopback address: {' and '.join(missing)} required to serve on it")
+
+
 def _credentials_or_none(cfg: Config):
     r = cfg.remote
     if r.tls_cert and r.tls_key:
@@ -144,6 +217,7 @@ def start_server(cfg: Config, engine, bind: str | None = None) -> tuple[grpc.Ser
     """Serve ``engine``; returns (server, bound port). ``bind`` overrides remote.bind (port 0: any free)."""
     r = cfg.remote
     token = os.environ.get(r.token_env) or None
+    check_serving(cfg, bind or r.bind, token)
     options = [("grpc.max_receive_message_length", r.max_message_bytes),
                ("grpc.max_send_message_length", r.max_message_bytes)]  # fmt: skip
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=options)
