@@ -7,12 +7,18 @@ else the robot's from calibration), ``reset`` and ``success`` (what the operator
 ``checkpoint_dir`` / ``tokenizer_dir`` (optional, the task's own finetuned checkpoint) and
 ``overrides`` (config keys, as with ``--set``; an ``policy.action_rate_hz`` override changes the
 tuned U's cache key, so U is tuned again for it).
+
+A task overrides the operator's config file, so it may set only what describes the policy's
+execution for that task (:data:`OVERRIDABLE`: the UAD settings and the checkpoint's chunking and
+action format); the safety limits, the robot, the controller, the gripper, the cameras and where
+runs are written stay the operator's. A task's name is its file's stem, ``[a-z0-9_-]+``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +29,19 @@ from app.errors import UserError
 TASK_DIR = Path(__file__).resolve().parent
 KEYS = {"instruction", "instruction_verified", "time_limit_s", "home_joints_rad", "reset", "success",
         "checkpoint_dir", "tokenizer_dir", "overrides", "description"}  # fmt: skip
+OVERRIDABLE = ("uad.*", "policy.executed_actions", "policy.action_rate_hz", "policy.chunk_size",
+               "policy.action_representation", "policy.action_frame")  # fmt: skip
+NAME = re.compile(r"[a-z0-9_-]+")
+
+
+def overridable(key: str) -> bool:
+    return any(key == allowed or (allowed.endswith(".*") and (key == allowed[:-2] or key.startswith(allowed[:-1])))
+               for allowed in OVERRIDABLE)  # fmt: skip
+
+
+def check_name(name: str) -> None:
+    if not NAME.fullmatch(name):
+        raise UserError(f"task name {name!r}: only a-z, 0-9, _ and - (the name of a file in {TASK_DIR})")
 
 
 @dataclass(frozen=True)
@@ -55,13 +74,21 @@ def _where(path: Path, mark) -> str:
 
 
 def _marks(node) -> dict[str, tuple]:
-    """Each top-level key's (key mark, value mark), to point a message at the offending line."""
+    """Each top-level key's (key mark, value mark), to point a message at the offending line; the keys of
+    ``overrides`` as ``overrides.KEY``."""
     if not isinstance(node, yaml.MappingNode):
         return {}
-    return {k.value: (k.start_mark, v.start_mark) for k, v in node.value if isinstance(k, yaml.ScalarNode)}
+    marks = {}
+    for k, v in node.value:
+        if isinstance(k, yaml.ScalarNode):
+            marks[k.value] = (k.start_mark, v.start_mark)
+            if k.value == "overrides":
+                marks |= {f"overrides.{key}": (mark, None) for key, (mark, _) in _marks(v).items()}
+    return marks
 
 
 def load_task(path: Path) -> Task:
+    check_name(path.stem)
     text = path.read_text()
     try:
         marks = _marks(yaml.compose(text))
@@ -96,6 +123,9 @@ def load_task(path: Path) -> Task:
     overrides = data.get("overrides") or {}
     if not isinstance(overrides, dict):
         _fail("overrides", "expected a mapping of config keys to values")
+    for key in overrides:
+        if not overridable(str(key)):
+            _fail(f"overrides.{key}", f"a task may not override it; allowed: {', '.join(OVERRIDABLE)}", at_key=True)
     verified = data.get("instruction_verified", False)
     if not isinstance(verified, bool):
         _fail("instruction_verified", "expected true or false")
@@ -120,6 +150,7 @@ def load_tasks(directory: Path = TASK_DIR) -> tuple[dict[str, Task], list[str]]:
 
 
 def get_task(name: str, directory: Path = TASK_DIR) -> Task:
+    check_name(name)
     path = directory / f"{name}.yaml"
     if not path.exists():
         known = ", ".join(p.stem for p in sorted(directory.glob("*.yaml")))
