@@ -117,3 +117,14 @@ def test_a_full_disk_is_one_line_and_leaves_the_file_readable(run, monkeypatch, 
     monkeypatch.undo()
     assert [(r["index"], r["label"]) for r in run.episodes()] == [(0, None)]
     assert [p.name for p in run.path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_a_full_disk_ends_the_run_in_one_line_saying_the_arm_is_stopped(run, monkeypatch):
+    from app.runtime.operator import _record
+
+    monkeypatch.setattr(os, "write", lambda fd, data: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left")))
+    with pytest.raises(UserError) as err:
+        _record(run, rec(0), print)
+    monkeypatch.undo()
+    assert "disk full" in str(err.value) and "the arm is stopped" in str(err.value) and "\n" not in str(err.value)
+    assert run.episodes() == []

@@ -87,11 +87,13 @@ def test_malformed_records_are_refused_with_the_line_number(tmp_path):
         bad.episodes()
 
 
-def test_a_torn_last_line_is_the_lost_episode_not_an_error(tmp_path):
+def test_a_torn_last_line_is_the_lost_episode_kept_aside_not_an_error(tmp_path):
     run = make_run(tmp_path, "t", [rec("button", "uad", 0, "success", 1.0)])
     with open(run.path / "episodes.jsonl", "a") as f:
         f.write('{"task": "button", "ind')
-    assert [r["index"] for r in run.episodes()] == [0]
+    reopened = RunDir.open(run.path)
+    assert [r["index"] for r in reopened.episodes()] == [0] and reopened.warnings
+    assert (run.path / "episodes.jsonl.torn").read_text() == '{"task": "button", "ind\n'
 
 
 def test_one_episode_gives_no_interval_and_every_figure_shows_its_n(tmp_path):
