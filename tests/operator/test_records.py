@@ -67,6 +67,11 @@ def test_label_and_report_say_that_they_repaired_a_torn_line(run):
     assert "torn last line" in label.stderr and "episodes.jsonl.torn" in label.stderr
     assert (run.path / "episodes.jsonl.torn").read_bytes() == b'{"task": "but\n'
     assert RunDir.open(run.path).episodes()[0]["label"] == "success"
+    with open(run.path / "episodes.jsonl", "ab") as f:
+        f.write(b'{"task": "butt')
+    report = subprocess.run([*CLI, "report", str(run.path)], capture_output=True, text=True)
+    assert report.returncode == 0 and "torn last line" in report.stderr, report.stderr
+    assert (run.path / "episodes.jsonl.torn").read_bytes() == b'{"task": "but\n{"task": "butt\n'  # appended
 
 
 def test_relabelling_never_loses_an_append_of_a_running_session(run, monkeypatch):
