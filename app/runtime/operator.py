@@ -267,7 +267,7 @@ def _record(run: RunDir, record: dict, say) -> int:
     expected = record["index"]
     try:
         index = run.append(record)
-    except UserError as exc:  # a full disk: the arm has stopped already; one line, no traceback
+    except UserError as exc:  # a full disk, say: the episode has ended, so the arm has stopped already
         raise UserError(f"{exc} (the arm is stopped; free some space, then --resume {run.path})") from None
     _say_warnings(run, say)
     if index != expected:
