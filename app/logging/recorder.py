@@ -26,6 +26,7 @@ The file is flushed every second, so a recording stays readable after a crash of
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -40,6 +41,9 @@ from app.config import ActionLayout
 
 QUEUE_DEPTH = 256
 FLUSH_EVERY_S = 1.0
+FLUSH_TIMEOUT_S = 5.0
+CLOSE_TIMEOUT_S = 10.0  # for the writer thread to drain the queue
+
 SERIES = ("x_m", "y_m", "z_m")
 
 
@@ -230,20 +234,28 @@ class EpisodeRecorder:
             item = self._queue.get()
             if item is None:
                 break
+            if self.error is not None:  # after a failure: drained and discarded, so that close() never waits
+                self.dropped += 1
+                continue
             try:
                 self._write(item)
                 self.written += 1
+                if time.monotonic() - last_flush > FLUSH_EVERY_S:
+                    self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                    last_flush = time.monotonic()
             except Exception as exc:  # a failing disk: reported to the watchdog, never raised into control
                 self.error = f"recording {self.path}: {exc}"
-            if time.monotonic() - last_flush > FLUSH_EVERY_S:
-                self._rec.flush()
-                last_flush = time.monotonic()
 
     def close(self) -> None:
+        """Returns within about CLOSE_TIMEOUT_S + FLUSH_TIMEOUT_S whatever the writer thread or the disk do."""
         self._sampling.set()
         if self._sampler is not None:
             self._sampler.join(timeout=5)
-        self._queue.put(None)
-        self._thread.join(timeout=10)
-        self._rec.flush()
-        self._rec.disconnect()
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=CLOSE_TIMEOUT_S)
+        self._thread.join(timeout=CLOSE_TIMEOUT_S)
+        try:
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            self._rec.disconnect()
+        except Exception as exc:
+            self.error = self.error or f"recording {self.path}: {exc}"
