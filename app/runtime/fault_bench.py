@@ -236,7 +236,8 @@ def run_fault_episode(args) -> int:
 # ==================================================================================== the bench
 
 
-def _controller_children(pid: int) -> list[int]:
+def controller_children(pid: int) -> list[int]:
+    """The controller processes (spawned children) of the main process ``pid``."""
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -373,7 +374,7 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
                 time.sleep(0.05)  # the second one arrives while the arm brakes
     else:
         whom, sig = case.inject
-        children = _controller_children(proc.pid)
+        children = controller_children(proc.pid)
         target = proc.pid if whom == "main" else children[0]
         (out / "injected_ns").write_text(now)
         os.kill(target, getattr(signal, sig))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from app.config import CONFIG_DIR
+from app.runtime.fault_bench import controller_children
 from app.runtime.servo_loop import Fault, ServoLoop
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
@@ -62,21 +63,6 @@ def test_the_stop_reaches_the_controller_on_the_wire_after_the_controller_dies(t
     # snapshot was taken after the episode: the last command the mock got is the main process's Stop()
     assert snapshot["commands"][-1] == "Stop()"
     assert snapshot["speed_rad_s"] < 1e-6 and snapshot["overspeed_alarms"] == 0
-
-
-def controller_children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (entry / "cmdline").read_bytes()
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == pid and b"spawn_main" in cmdline:
-            found.append(int(entry.name))
-    return found
 
 
 def test_main_process_killed_the_controller_brakes_sends_stop_and_exits(tmp_path):
