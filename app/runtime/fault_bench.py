@@ -2,7 +2,8 @@
 
 Each row is one episode of its own process (``python -m app.runtime.fault_bench episode ...``)
 against a mock controller the bench starts (a child process). The stand-in policy sweeps joint 1
-back and forth at 80% of its velocity limit, so braking is real. About 1.5 s in, the fault is
+back and forth at 80% of its velocity limit (or of the tool-speed limit, where that is stricter),
+so braking is real. About 1.5 s in, the fault is
 injected: by the mock (``MockController`` fault injection), inside the episode's process (a
 camera, the gripper, the disk, the policy, the operator), or from outside (signals, killing the
 main or the controller process). Then, per row:
@@ -148,10 +149,15 @@ def _episode_config(cfg_path: Path, case: FaultCase, dashboard_port: int, feedba
 
 def _sweep_engine(cfg: Config, case: FaultCase):
     """The sleeping stand-in with actions that sweep joint 1 at 80% of its velocity limit."""
+    # 80% of joint 1's limit, or of the tool-speed limit at the tool's distance from joint 1's axis
+    # (at the home pose the tool-speed limit is the stricter one).
+    from app.control.kinematics import Nova2Kinematics
     from app.policy.engine import EngineSettings
     from app.runtime.sleeping_engine import SleepingEngine
 
-    speed = SWEEP_SPEED_FRACTION * cfg.robot.max_velocity_rad_s[0]
+    tool = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad).fk(np.asarray(cfg.robot.home_joints_rad))
+    radius = max(float(np.hypot(*tool.translation[:2])), 1e-3)
+    speed = SWEEP_SPEED_FRACTION * min(cfg.robot.max_velocity_rad_s[0], cfg.safety.max_tool_speed_m_s / radius)
     t_act = 1.0 / cfg.policy.action_rate_hz
     fail = {"nan": False, "fails": False, "stalls": False, "ik": False, "box": False}
 
@@ -329,16 +335,19 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
         alarms = mock.call("alarms")
     records = sorted(out.glob("episode-*.json"))
     record = json.loads(records[0].read_text()) if records else None
-    before = [m for m in motion if m[0] <= injected_ns] or motion[:1]
+    stop_started = (record or {}).get("controller", {}).get("stop_started_ns") or 0
+    # Braking is judged from where the stop began (the app's detection; the injection when no record
+    # says): until then a fault defined by silence legitimately keeps the planned motion going.
+    brake_from = max(stop_started, injected_ns)
+    before = [m for m in motion if m[0] <= brake_from] or motion[:1]
     q0, qd0 = np.asarray(before[-1][1]), np.abs(np.asarray(before[-1][2]))
-    rest_ns = _rest_after(motion, injected_ns)
+    rest_ns = _rest_after(motion, brake_from)
     q_rest = np.asarray(next((m[1] for m in motion if rest_ns is not None and m[0] >= rest_ns), motion[-1][1]))
     braking_rad = np.abs(q_rest - q0)
     kin = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
     braking_mm = 1000.0 * float(np.linalg.norm(kin.fk(q_rest).translation - kin.fk(q0).translation))
     budget = _budget_s(cfg, case)
-    allowed = _allowed_distance(cfg, qd0, budget)
-    stop_started = (record or {}).get("controller", {}).get("stop_started_ns")
+    allowed = _allowed_distance(cfg, qd0, 2 * cfg.robot.servo_period_s if stop_started else budget)
     detected_ms = (stop_started - injected_ns) / 1e6 if stop_started and case.evidence != "none" else None
     stop_delivered = bool(stops) and all(t <= stops[0] for t in servoj_after)
     killed_main = case.where == "kill" and case.inject[0] == "main"
