@@ -4,6 +4,9 @@ import tempfile
 
 import pytest
 
+from app.config import CONFIG_DIR, load_config
+from app.policy.tiny import make_tiny_policy
+
 # Tuned-U results and other caches go to a throw-away folder, never the developer's ~/.cache.
 os.environ["NOVA_UAD_CACHE"] = tempfile.mkdtemp(prefix="nova-uad-test-cache-")
 
@@ -14,3 +17,14 @@ def closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def sim_config():
+    return load_config(CONFIG_DIR / "sim.yaml")
+
+
+@pytest.fixture(scope="session")
+def tiny_dir(tmp_path_factory, sim_config):
+    """A tiny pi0.5 saved the way a real checkpoint is (the repository's models/ may not exist yet)."""
+    return make_tiny_policy(tmp_path_factory.mktemp("tiny-pi05"), sim_config)

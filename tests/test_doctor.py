@@ -60,8 +60,9 @@ def test_a_port_that_accepts_any_connection_is_not_a_robot():
     assert "Traceback" not in proc.stderr
 
 
-def test_doctor_mock_starts_the_simulator_and_reads_mode_errors_and_feedback():
-    proc = run_doctor("sim.yaml", "--mock")
+def test_doctor_mock_starts_the_simulator_and_reads_mode_errors_and_feedback(tiny_dir):
+    proc = run_doctor("sim.yaml", "--mock", "--set", f"policy.checkpoint_dir={tiny_dir}",
+                      "--set", f"policy.tokenizer_dir={tiny_dir}/tokenizer")  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "answers RobotMode() -> 4 DISABLED" in proc.stdout
     assert "PASS  robot error state: mode DISABLED, no alarms" in proc.stdout

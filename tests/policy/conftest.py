@@ -3,19 +3,7 @@ import dataclasses
 import pytest
 import torch
 
-from app.config import CONFIG_DIR, load_config
 from app.policy.loading import load_policy
-from app.policy.tiny import make_tiny_policy
-
-
-@pytest.fixture(scope="session")
-def sim_config():
-    return load_config(CONFIG_DIR / "sim.yaml")
-
-
-@pytest.fixture(scope="session")
-def tiny_dir(tmp_path_factory, sim_config):
-    return make_tiny_policy(tmp_path_factory.mktemp("tiny-pi05"), sim_config)
 
 
 @pytest.fixture(scope="session")
