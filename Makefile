@@ -9,12 +9,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test lint lock clean proto
 
-$(STAMP): pyproject.toml requirements.lock
+PLUGINS := plugins/lerobot_robot_dobot_nova2
+
+$(STAMP): pyproject.toml requirements.lock $(addsuffix /pyproject.toml,$(PLUGINS))
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found: install Python 3.12 (pyenv: 'pyenv install 3.12'; the .python-version here then selects it) or run 'make PYTHON=/path/to/python3.12'"; exit 1; }
 	@if [ -x $(BIN)/python ] && ! $(BIN)/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null; then echo "removing stale $(VENV) (not Python 3.12)"; rm -rf $(VENV); fi
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev]'
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev]' $(addprefix -e ,$(PLUGINS))
 	@touch $(STAMP)
 
 TINY := models/tiny-pi05

@@ -693,7 +693,14 @@ def validate(cfg: Config, origins: dict | None = None, src: str = "<config>") ->
             )
 
 
+STATE_SIZES = {"joint_positions": 6, "joint_velocities": 6, "tool_position": 3, "tool_rotation": 3, "gripper": 1}
+
+
 def _validate_layout(p: PolicyConfig, refuse) -> None:
+    for i, comp in enumerate(p.features.state):
+        if comp.size != STATE_SIZES[comp.name]:
+            size = STATE_SIZES[comp.name]
+            refuse(f"policy.features.state[{i}].size", f"{comp.name} has {size} values, not {comp.size}")
     layout = p.features.action_layout
     dim = p.features.action_dim
     used: list[int] = []

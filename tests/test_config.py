@@ -139,3 +139,8 @@ def test_cli_validate_missing_file():
         [sys.executable, "-m", "app.cli", "config", "validate", "/nonexistent/x.yaml"], capture_output=True, text=True
     )
     assert proc.returncode != 0 and proc.stderr.strip() == "error: /nonexistent/x.yaml: file not found"
+
+
+def test_a_state_component_of_the_wrong_size_is_refused():
+    with pytest.raises(ConfigError, match=r"policy.features.state\[0\].size: tool_position has 3 values, not 2"):
+        load_config(CONFIG_DIR / "sim.yaml", ["policy.features.state=[{name: tool_position, size: 2, unit: m}]"])

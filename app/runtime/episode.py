@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from app.config import Config, dump_yaml
+from app.config import Config, FeatureMapping, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
 from app.errors import StopSignal
@@ -142,10 +142,22 @@ def connect_hardware(cfg: Config, synthetic_factory=None, servo: str = "process"
     return hw
 
 
-def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict, np.ndarray, dict]:
-    """(LeRobot observation, the measured joints at this moment, the frames used) for one chunk."""
-    import torch
+STATE_NAMES = {
+    "joint_positions": [f"joint{i}_rad" for i in range(1, 7)],
+    "joint_velocities": [f"joint{i}_rad_s" for i in range(1, 7)],
+    "tool_position": ["x_m", "y_m", "z_m"],
+    "tool_rotation": ["rx_rad", "ry_rad", "rz_rad"],
+    "gripper": ["gripper"],
+}
 
+
+def state_names(features: FeatureMapping) -> list[str]:
+    """A name per element of observation.state (LeRobot's feature names), in order: name and unit."""
+    return [name for comp in features.state for name in STATE_NAMES[comp.name]]
+
+
+def state_vector(cfg: Config, hw: Hardware) -> tuple[np.ndarray, np.ndarray]:
+    """(observation.state as the feature mapping lays it out, the measured joints it was made from)."""
     state = hw.arm.state()
     q = state.q_rad
     pose = hw.kinematics.fk(q)
@@ -161,7 +173,15 @@ def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict
             parts.append(pin.log3(pose.rotation))
         elif comp.name == "gripper":
             parts.append([hw.gripper.position if hw.gripper is not None else 0.0])
-    obs = {"observation.state": torch.tensor(np.concatenate(parts), dtype=torch.float32), "task": instruction}
+    return np.concatenate(parts).astype(float), q
+
+
+def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict, np.ndarray, dict]:
+    """(LeRobot observation, the measured joints at this moment, the frames used) for one chunk."""
+    import torch
+
+    vector, q = state_vector(cfg, hw)
+    obs = {"observation.state": torch.tensor(vector, dtype=torch.float32), "task": instruction}
     frames = {}
     for key, cam in cfg.policy.features.images.items():
         frame, stamp = hw.cameras[cam].latest()

@@ -1,0 +1,163 @@
+"""`--robot.type=dobot_nova2`: LeRobot finds it as an installed plugin, and every action it sends goes through
+nova-uad's IK, streamer, safety checker and watchdogs (judged on the mock's side of the wire)."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
+
+from app.config import CONFIG_DIR, load_config
+from app.control.kinematics import Nova2Kinematics
+from app.runtime.action_stream import StreamStopped
+from drivers.mock.controller import MockController, MockSettings
+
+STATE = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
+
+
+@pytest.fixture
+def controller():
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as m:
+        yield m
+
+
+@pytest.fixture
+def robot(controller, tmp_path):
+    config = DobotNova2Config(dashboard_port=controller.dashboard_port, feedback_port=controller.feedback_port,
+                              calibration_dir=tmp_path, overrides=["robot.connect_timeout_s=1.0"])  # fmt: skip
+    robot = DobotNova2(config)
+    robot.connect()
+    yield robot
+    if robot.is_connected:
+        robot.disconnect()
+
+
+def pose_action(obs, dx=0.0, dz=0.0, gripper=None):
+    action = {name: obs[name] for name in STATE}
+    action["x_m"] += dx
+    action["z_m"] += dz
+    if gripper is not None:
+        action["gripper"] = gripper
+    return action
+
+
+def tool_of(q):
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    return Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad).fk(np.asarray(q)).translation
+
+
+def send_for(robot, action, seconds):
+    """Send the same action every action period, as LeRobot's loop does (an action is a target for one period)."""
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            robot.send_action(action)
+        except StreamStopped:
+            return
+        time.sleep(period)
+
+
+def servoj_targets(controller):
+    return [c for c in controller.snapshot(100000)["commands"] if c.lower().startswith("servoj")]
+
+
+def test_lerobot_discovers_the_installed_plugin_distribution(tmp_path):
+    code = "\n".join([
+        "import pathlib",
+        "from lerobot.utils.import_utils import register_third_party_plugins",
+        "register_third_party_plugins()",
+        "from lerobot.robots.config import RobotConfig",
+        "from lerobot.robots.utils import make_robot_from_config",
+        f"config = RobotConfig.get_choice_class('dobot_nova2')(calibration_dir=pathlib.Path({str(tmp_path)!r}))",
+        "r = make_robot_from_config(config)",
+        "print(type(r).__module__, type(r).__name__, sorted(r.action_features))",
+    ])  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "lerobot_robot_dobot_nova2.dobot_nova2 DobotNova2" in out.stdout
+    assert "'x_m'" in out.stdout and "'gripper'" in out.stdout
+
+
+def test_features_are_named_after_the_feature_mapping(tmp_path):
+    robot = DobotNova2(DobotNova2Config(calibration_dir=tmp_path))
+    assert list(robot.action_features) == STATE
+    features = robot.observation_features
+    assert [k for k, v in features.items() if v is float] == STATE
+    assert features["front"] == (224, 224, 3) and features["wrist"] == (224, 224, 3)
+
+
+def test_actions_move_the_tool_through_the_control_path_without_alarms(robot, controller):
+    obs = robot.get_observation()
+    assert set(robot.observation_features) <= set(obs)
+    assert obs["front"].shape == (224, 224, 3)
+    start = np.array([obs["x_m"], obs["y_m"], obs["z_m"]])
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    for i in range(1, 21):  # 2 mm per action along base x
+        robot.send_action(pose_action(obs, dx=0.002 * i))
+        time.sleep(period)
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and not robot.stream.drained():
+        robot.stream.flush()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    moved = tool_of(controller.snapshot()["q"]) - start
+    assert moved == pytest.approx([0.04, 0.0, 0.0], abs=1e-3)
+    assert controller.alarms() == []
+    assert robot.stop_reason is None
+
+
+def test_a_jump_is_smoothed_within_the_limits_not_sent_as_one_servoj(robot, controller):
+    obs = robot.get_observation()
+    before = len(servoj_targets(controller))
+    send_for(robot, pose_action(obs, dx=0.15), 2.5)
+    time.sleep(0.5)
+    targets = servoj_targets(controller)[before:]
+    assert len(targets) > 50  # streamed over many servo periods
+    q = np.array([[float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]] for t in targets])
+    step = np.abs(np.diff(np.radians(q), axis=0)).max(axis=0)
+    limit = np.asarray(robot.deployment.robot.max_velocity_rad_s) * robot.deployment.robot.servo_period_s
+    assert np.all(step <= limit * 1.001)
+    assert controller.alarms() == [] and robot.stop_reason is None
+    assert tool_of(controller.snapshot()["q"])[0] == pytest.approx(obs["x_m"] + 0.15, abs=2e-3)
+
+
+def test_an_action_outside_the_workspace_box_ends_in_stop_and_refuses_further_actions(robot, controller):
+    obs = robot.get_observation()
+    box_min_z = robot.deployment.safety.workspace_box_m[0][2]
+    send_for(robot, pose_action(obs, dz=box_min_z - obs["z_m"] - 0.05), 10.0)  # 5 cm below the box floor
+    time.sleep(0.2)
+    assert "workspace box" in (robot.stop_reason or "")
+    assert controller.arrivals("stop"), "Stop() never reached the controller"
+    with pytest.raises(StreamStopped, match="workspace box"):
+        robot.send_action(pose_action(obs))
+    for t in servoj_targets(controller):
+        q = np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]])
+        assert tool_of(q)[2] >= box_min_z - 1e-9
+
+
+def test_a_non_finite_or_incomplete_action_is_refused_and_nothing_moves(robot, controller):
+    obs = robot.get_observation()
+    with pytest.raises(ValueError, match="non-finite"):
+        robot.send_action(pose_action(obs, dx=float("nan")))
+    with pytest.raises(ValueError, match="lacks gripper"):
+        robot.send_action({k: v for k, v in pose_action(obs).items() if k != "gripper"})
+    time.sleep(0.3)
+    assert tool_of(controller.snapshot()["q"]) == pytest.approx([obs["x_m"], obs["y_m"], obs["z_m"]], abs=1e-5)
+    assert robot.stop_reason is None and robot.stream.pushed == 0
+
+
+def test_disconnect_brakes_and_sends_stop(robot, controller):
+    obs = robot.get_observation()
+    send_for(robot, pose_action(obs, dx=0.1), 0.4)  # moving now
+    assert controller.snapshot()["speed_rad_s"] > 0.05
+    robot.disconnect()
+    assert not robot.is_connected
+    assert controller.arrivals("stop")
+    assert controller.snapshot()["speed_rad_s"] < 1e-3
+    rot = pin.exp3(np.array([obs["rx_rad"], obs["ry_rad"], obs["rz_rad"]]))
+    assert np.allclose(rot @ rot.T, np.eye(3))
