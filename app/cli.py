@@ -174,6 +174,14 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--only", nargs="+", metavar="FAULT", help="run only these faults (names as printed)")
     faults.add_argument("--json", action="store_true", help="print one JSON object")
     faults.add_argument("--markdown", action="store_true", help="print the fault table the README shows, run nothing")
+    safety = bench_sub.add_parser(
+        "safety",
+        help="the safety checker, the streamer's limits and the braking margin over 100,000+ hypothesis examples",
+    )
+    safety.add_argument("--examples", type=bounded(int, 1, 10**8), default=100_000,
+                        help="examples for the checker and for the streamer (default 100000)")  # fmt: skip
+    safety.add_argument("--margin-examples", type=bounded(int, 1, 10**7), default=2000,
+                        help="examples for the braking margin (seconds of motion each; default 2000)")  # fmt: skip
     remote = bench_sub.add_parser("remote", help="AAL and DBL local vs remote (gRPC, loopback) at 0, 5, 20 ms RTT")
     _add_config_args(remote)
     remote.add_argument("--seconds", type=SECONDS, default=5.0, help="episode length per setup (default 5 s)")
@@ -454,6 +462,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from app.runtime.fault_bench import main_fault_bench
 
         return main_fault_bench(args, Path(args.config))
+    if args.bench == "safety":
+        from app.control.safety_properties import run_all
+
+        return 1 if run_all(args.examples, args.margin_examples) else 0
     cfg = load_config(args.config, args.overrides)
     if args.bench == "remote":
         from app.remote.bench import main_remote_bench

@@ -246,6 +246,15 @@ class SafetyConfig:
     # Measured joints further than this from the last ServoJ sent (any joint) is a fault. At full speed
     # the arm trails the command by about (two servo periods + its own lag) x speed: ~0.04 rad at 1.57 rad/s.
     max_tracking_error_rad: float = field(default=0.1, metadata=_check(0.0, 1.0, lo_open=True))
+    # Multiplies every velocity, acceleration and jerk limit the streamer and the checker use (the joints'
+    # and the tool speed): the controller's SpeedFactor does not scale ServoJ. real.yaml starts at 0.25.
+    speed_scale: float = field(default=1.0, metadata=_check(0.0, 1.0, lo_open=True))
+    # The table's surface (base-frame z) and how far above it the elbow, wrist and flange stay, wherever
+    # braking would bring them to rest; the tool point stays in workspace_box_m.
+    table_z_m: float = field(default=0.0, metadata=_check(-1.0, 1.0))
+    link_clearance_m: float = field(default=0.05, metadata=_check(0.0, 0.5))
+    # A policy runs only with robot.tool_offset and workspace_box_m set by `nova-uad calibrate` (real arms).
+    require_calibration: bool = False
 
 
 @dataclass(frozen=True)
@@ -323,6 +332,8 @@ class Config:
     remote: RemoteConfig = RemoteConfig()
     # Where each top-level key came from, for messages; not part of the config's meaning.
     sources: tuple[str, ...] = field(default=(), compare=False, repr=False)
+    # The keys a calibration overlay (configs/calibration/<robot.id>.yaml) set and nothing overrode.
+    calibrated: tuple[str, ...] = field(default=(), compare=False, repr=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,19 +428,44 @@ def load_config(
     robot = data.get("robot")
     robot_id = robot.get("id", RobotConfig.id) if isinstance(robot, dict) else None
     cal_dir = Path(calibration_dir) if calibration_dir is not None else CONFIG_DIR / "calibration"
-    if isinstance(robot_id, str):
+    cal_path = None
+    if isinstance(robot_id, str) and (cal_dir / f"{robot_id}.yaml").exists():
         cal_path = cal_dir / f"{robot_id}.yaml"
-        if cal_path.exists():
-            data = _merge(data, _calibration_overlay(cal_path), origins, str(cal_path))
+        data = _merge(data, _calibration_overlay(cal_path), origins, str(cal_path))
 
     for text in overrides:
         key, value = parse_override(text)
         data = _merge(data, _nest(key, value), origins, "--set")
 
     cfg = _build(Config, data, "", origins, str(path.resolve()))
-    cfg = dataclasses.replace(cfg, cameras=_bound_cameras(cfg), sources=tuple(sorted(set(origins.values()))))
+    calibrated = tuple(sorted(k for k, source in origins.items() if cal_path is not None and source == str(cal_path)))
+    cfg = dataclasses.replace(cfg, cameras=_bound_cameras(cfg), sources=tuple(sorted(set(origins.values()))),
+                              calibrated=calibrated)  # fmt: skip
     validate(cfg, origins, str(path.resolve()))
     return cfg
+
+
+def require_calibration(cfg: Config) -> None:
+    """Raise ConfigError if this config may not drive the arm from a policy or LeRobot yet."""
+    reason = calibration_refusal(cfg)
+    if reason:
+        raise ConfigError(reason)
+
+
+def calibration_refusal(cfg: Config) -> str | None:
+    """Why this config may not run a policy yet (``safety.require_calibration``), or None."""
+    if not cfg.safety.require_calibration:
+        return None
+    missing = []
+    offset_calibrated = any(k.startswith("robot.tool_offset") for k in cfg.calibrated)
+    if not offset_calibrated or not any(cfg.robot.tool_offset.translation_m):
+        missing.append("robot.tool_offset (`nova-uad calibrate tcp`)")
+    if "safety.workspace_box_m" not in cfg.calibrated:
+        missing.append("safety.workspace_box_m (`nova-uad calibrate workspace`)")
+    if not missing:
+        return None
+    return (f"safety.require_calibration: {' and '.join(missing)} must come from this arm's calibration "
+            f"(configs/calibration/{cfg.robot.id}.yaml) before a policy drives it")  # fmt: skip
 
 
 def _bound_cameras(cfg: Config) -> tuple[CameraConfig, ...]:
@@ -439,6 +475,9 @@ def _bound_cameras(cfg: Config) -> tuple[CameraConfig, ...]:
         bound = cfg.camera_calibration.get(cam.name)
         out.append(dataclasses.replace(cam, source=bound.source) if bound and bound.source else cam)
     return tuple(out)
+
+
+INTERNAL_FIELDS = ("sources", "calibrated")
 
 
 def _calibration_overlay(path: Path) -> dict:
@@ -581,7 +620,7 @@ def _build(cls: type, data: Any, prefix: str, origins: dict, src: str):
     if not isinstance(data, dict):
         _fail(origins, src, path, data, "a mapping")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "sources"}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in INTERNAL_FIELDS}
     kwargs = {}
     for key, value in data.items():
         full = f"{prefix}{key}"
@@ -728,7 +767,7 @@ def _validate_layout(p: PolicyConfig, refuse) -> None:
 def to_dict(obj: Any) -> Any:
     """Plain YAML-able form of a config (tuples become lists)."""
     if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.name != "sources"}
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.name not in INTERNAL_FIELDS}
     if isinstance(obj, (tuple, list)):
         return [to_dict(v) for v in obj]
     if isinstance(obj, dict):

@@ -39,6 +39,13 @@ policy:
   dtype: bfloat16
 
 safety:
+  # First runs on a new arm or task at a quarter of every velocity, acceleration and jerk limit; raise it
+  # (up to 1.0) once the policy's motions have been watched at this speed (see the README).
+  speed_scale: 0.25
+  # No policy or LeRobot tool drives the arm until `nova-uad calibrate tcp` and `calibrate workspace`
+  # have set robot.tool_offset and safety.workspace_box_m for this arm (configs/calibration/nova2-lab.yaml).
+  require_calibration: true
+  table_z_m: 0.0               # the base stands on the table; the elbow, wrist and flange stay 5 cm above it
   feedback_stale_s: 0.024      # 3 feedback periods
   camera_stale_s: 0.2
   inference_stall_s: 1.0

@@ -14,6 +14,9 @@ from app.errors import MotionStopped
 
 FLANGE_FRAME = "Link6"
 TOOL_FRAME = "tool"
+# The points the safety checker keeps above the table: the elbow (joint 3), the wrist centre (joint 5), the
+# flange; the tool point is checked against the workspace box as well.
+LINK_POINTS = {"elbow": "Link3", "wrist": "Link5", "flange": FLANGE_FRAME}
 
 
 class IKError(MotionStopped):
@@ -40,6 +43,7 @@ class Nova2Kinematics:
         self.tool_frame = self.model.addFrame(
             pin.Frame(TOOL_FRAME, parent.parentJoint, flange, parent.placement * placement, pin.FrameType.OP_FRAME)
         )
+        self._link_frames = [self.model.getFrameId(name) for name in LINK_POINTS.values()]
         self.data = self.model.createData()
         if joint_limits_rad is None:
             self.lower = self.model.lowerPositionLimit.copy()
@@ -51,6 +55,12 @@ class Nova2Kinematics:
     def fk(self, q: np.ndarray) -> pin.SE3:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
         return self.data.oMf[self.tool_frame].copy()
+
+    def points(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tool position [3], the LINK_POINTS positions [3, 3] in that order), base frame, one FK."""
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        oMf = self.data.oMf
+        return oMf[self.tool_frame].translation.copy(), np.array([oMf[f].translation for f in self._link_frames])
 
     def jacobian(self, q: np.ndarray, reference=pin.LOCAL_WORLD_ALIGNED) -> np.ndarray:
         """6x6 Jacobian of the tool frame (linear rows first)."""

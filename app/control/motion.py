@@ -28,16 +28,31 @@ class MoveInterrupted(SafetyViolation):
 
 
 def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0) -> ServoStreamer:
-    r = cfg.robot
+    """The streamer within ``limits`` (safety.speed_scale applied there) times ``speed_fraction``."""
     return ServoStreamer(
         limits.lower_rad,
         limits.upper_rad,
-        np.asarray(r.max_velocity_rad_s) * speed_fraction,
-        np.asarray(r.max_acceleration_rad_s2) * speed_fraction,
-        np.asarray(r.max_jerk_rad_s3) * speed_fraction,
-        r.servo_period_s,
+        limits.max_velocity_rad_s * speed_fraction,
+        limits.max_acceleration_rad_s2 * speed_fraction,
+        limits.max_jerk_rad_s3 * speed_fraction,
+        cfg.robot.servo_period_s,
         1.0 / cfg.policy.action_rate_hz,
     )
+
+
+def checked_step(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray | None) -> np.ndarray:
+    """The streamer's next command, checked, and with it the stop that could follow it: if braking after this
+    command would take the tool out of the box or a link down to the table, the command is taken back and the
+    streamer brakes from where it was (whose stop was checked a period ago), and SafetyViolation says why."""
+    saved = streamer.save_state()
+    q = streamer.step()
+    safety.check(q, previous)
+    if not streamer.holding:  # a stop under way was checked when it began
+        reason = safety.stopping_violation(streamer.braking_path())
+        if reason:
+            streamer.restore_state(saved)
+            raise SafetyViolation(f"{reason}: stopping now, early enough to stay inside")
+    return q
 
 
 class MotionController:
@@ -103,8 +118,7 @@ class MotionController:
 
     def tick(self) -> np.ndarray:
         """The next joint command, safety-checked; raises SafetyViolation instead of returning a bad one."""
-        q = self.streamer.step()
-        self.safety.check(q, self._last_command)
+        q = checked_step(self.streamer, self.safety, self._last_command)
         self._last_command = q
         return q
 
@@ -146,8 +160,11 @@ def move_to_joints(
     previous = np.asarray(q_start, dtype=float)
     start = next_tick = clock()
     while True:
-        q = streamer.step()
-        safety.check(q, previous)
+        try:
+            q = checked_step(streamer, safety, previous)
+        except SafetyViolation as exc:
+            _brake(streamer, safety, previous, send, period, clock, sleep, stop_now)
+            raise MoveInterrupted(f"move stopped: {exc}") from None
         send(q)
         previous = q
         if streamer.at_rest and np.max(np.abs(q - goal)) <= tolerance_rad:

@@ -1,9 +1,13 @@
 """The last check before a joint command leaves the application.
 
 Every outgoing command must be finite, inside the joint limits less a margin, reachable from
-the previous command within one cycle at the velocity limit, and put the tool inside the
-workspace box below the maximum tool speed. A violation raises :class:`SafetyViolation`
-with the reason; the caller stops the stream instead of sending.
+the previous command within one cycle at the velocity limit, put the tool inside the
+workspace box below the maximum tool speed, and keep the elbow, the wrist and the flange
+``link_clearance_m`` above the table. The same box and table hold for the whole braking
+trajectory that would follow the command (:meth:`SafetyChecker.stopping_violation`): the stream
+stops early enough that the arm comes to rest inside. A violation raises :class:`SafetyViolation`
+with the reason; the caller stops the stream instead of sending. ``safety.speed_scale`` scales
+every velocity limit here and every velocity, acceleration and jerk limit of the streamer.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.config import Config
-from app.control.kinematics import Nova2Kinematics
+from app.control.kinematics import LINK_POINTS, Nova2Kinematics
 from app.errors import MotionStopped
 
 # Finite differences of a Ruckig-sampled trajectory exceed the continuous bound by rounding only.
@@ -28,23 +32,33 @@ class SafetyViolation(MotionStopped):
 class SafetyLimits:
     lower_rad: np.ndarray
     upper_rad: np.ndarray
-    max_velocity_rad_s: np.ndarray
+    max_velocity_rad_s: np.ndarray  # speed_scale applied, as every limit below
+    max_acceleration_rad_s2: np.ndarray
+    max_jerk_rad_s3: np.ndarray
     workspace_min_m: np.ndarray
     workspace_max_m: np.ndarray
     max_tool_speed_m_s: float
+    table_z_m: float = -np.inf
+    link_clearance_m: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: Config) -> SafetyLimits:
-        limits = np.asarray(cfg.robot.joint_limits_rad, dtype=float)
-        margin = cfg.safety.joint_limit_margin_rad
-        box = np.asarray(cfg.safety.workspace_box_m, dtype=float)
+        r, s = cfg.robot, cfg.safety
+        limits = np.asarray(r.joint_limits_rad, dtype=float)
+        margin = s.joint_limit_margin_rad
+        box = np.asarray(s.workspace_box_m, dtype=float)
+        scale = s.speed_scale
         return cls(
             lower_rad=limits[:, 0] + margin,
             upper_rad=limits[:, 1] - margin,
-            max_velocity_rad_s=np.asarray(cfg.robot.max_velocity_rad_s, dtype=float),
+            max_velocity_rad_s=np.asarray(r.max_velocity_rad_s, dtype=float) * scale,
+            max_acceleration_rad_s2=np.asarray(r.max_acceleration_rad_s2, dtype=float) * scale,
+            max_jerk_rad_s3=np.asarray(r.max_jerk_rad_s3, dtype=float) * scale,
             workspace_min_m=box[0],
             workspace_max_m=box[1],
-            max_tool_speed_m_s=cfg.safety.max_tool_speed_m_s,
+            max_tool_speed_m_s=s.max_tool_speed_m_s * scale,
+            table_z_m=s.table_z_m,
+            link_clearance_m=s.link_clearance_m,
         )
 
     def clamp(self, q: np.ndarray) -> np.ndarray:
@@ -69,9 +83,10 @@ class SafetyChecker:
             raise SafetyViolation(
                 f"joint{j + 1} command {q[j]:.4f} rad outside [{lim.lower_rad[j]:.4f}, {lim.upper_rad[j]:.4f}]"
             )
-        position = self.kinematics.fk(q).translation.copy()
-        if np.any(position < lim.workspace_min_m) or np.any(position > lim.workspace_max_m):
-            raise SafetyViolation(f"tool position {np.round(position, 4).tolist()} m outside the workspace box")
+        position, links = self.kinematics.points(q)
+        reason = self._place_violation(position, links)
+        if reason:
+            raise SafetyViolation(reason)
         last, self._last = self._last, (q.copy(), position)
         if q_prev is None:
             return
@@ -89,3 +104,24 @@ class SafetyChecker:
         speed = np.linalg.norm(position - prev_position) / self.period_s
         if speed > lim.max_tool_speed_m_s * STEP_TOLERANCE:
             raise SafetyViolation(f"tool speed {speed:.3f} m/s exceeds {lim.max_tool_speed_m_s} m/s")
+
+    def _place_violation(self, position: np.ndarray, links: np.ndarray) -> str | None:
+        lim = self.limits
+        if np.any(position < lim.workspace_min_m) or np.any(position > lim.workspace_max_m):
+            return f"tool position {np.round(position, 4).tolist()} m outside the workspace box"
+        floor = lim.table_z_m + lim.link_clearance_m
+        low = links[:, 2] < floor
+        if low.any():
+            name = list(LINK_POINTS)[int(np.argmax(low))]
+            return (f"{name} at z {links[int(np.argmax(low)), 2]:.4f} m, below the table ({lim.table_z_m} m) "
+                    f"plus {lim.link_clearance_m} m clearance")  # fmt: skip
+        return None
+
+    def stopping_violation(self, path: np.ndarray) -> str | None:
+        """What would leave the box or come down to the table if braking started now (``path``: the
+        braking trajectory's joint positions, the last one where the arm comes to rest), or None."""
+        for q in path:
+            reason = self._place_violation(*self.kinematics.points(q))
+            if reason:
+                return f"braking from here: {reason}"
+        return None

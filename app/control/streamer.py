@@ -20,6 +20,9 @@ from app.control.safety import SafetyViolation
 DOFS = 6
 VELOCITY_SCALES = (1.0, 0.6, 0.3, 0.0)
 PATH_TOLERANCE_RAD = 1e-4
+# The braking margin samples the stop every 2 servo periods: at the tool-speed limit the tool moves
+# under 1 cm between samples, well inside the link clearance.
+BRAKING_SAMPLE_STEPS = 2
 
 
 class ServoStreamer:
@@ -39,6 +42,7 @@ class ServoStreamer:
         self.servo_period_s = servo_period_s
         self.action_period_s = action_period_s
         self._otg = Ruckig(DOFS, servo_period_s)
+        self._brake_otg = Ruckig(DOFS)  # offline: the braking trajectory of the braking margin
         self._inp = InputParameter(DOFS)
         self._out = OutputParameter(DOFS)
         self._inp.max_velocity = self.max_velocity
@@ -177,3 +181,40 @@ class ServoStreamer:
         if result == Result.Finished and not self._holding:
             self._hold()  # reached the target; without a new one, come to rest rather than turn back
         return q
+
+    # ---------------------------------------------------------------- braking margin
+    @property
+    def holding(self) -> bool:
+        return self._holding
+
+    def save_state(self) -> tuple:
+        """The streaming state, for :meth:`restore_state` (a command found unsafe is taken back)."""
+        inp = self._inp
+        return (np.array(inp.current_position), np.array(inp.current_velocity), np.array(inp.current_acceleration),
+                self._segment_steps)  # fmt: skip
+
+    def restore_state(self, state: tuple) -> None:
+        """Back to a saved state, braking from there: the command computed since is never sent."""
+        inp = self._inp
+        inp.current_position, inp.current_velocity, inp.current_acceleration, self._segment_steps = state
+        self._hold()
+
+    def braking_path(self, every_steps: int = BRAKING_SAMPLE_STEPS) -> np.ndarray:
+        """Joint positions along the stop that would start from the current state (every ``every_steps`` servo
+        periods, the last where the arm comes to rest), within the same limits as the stream."""
+        inp = self._inp
+        if np.all(np.abs(inp.current_velocity) < 1e-9) and np.all(np.abs(inp.current_acceleration) < 1e-9):
+            return np.array([inp.current_position])
+        brake = InputParameter(DOFS)
+        brake.control_interface = ControlInterface.Velocity
+        brake.current_position, brake.current_velocity = inp.current_position, inp.current_velocity
+        brake.current_acceleration = inp.current_acceleration
+        brake.target_velocity, brake.target_acceleration = np.zeros(DOFS), np.zeros(DOFS)
+        brake.max_velocity, brake.max_acceleration = inp.max_velocity, inp.max_acceleration
+        brake.max_jerk = inp.max_jerk
+        trajectory = Trajectory(DOFS)
+        if self._brake_otg.calculate(brake, trajectory) not in (Result.Working, Result.Finished):
+            raise SafetyViolation("no braking trajectory from the current state")
+        step = every_steps * self.servo_period_s
+        times = [*np.arange(step, trajectory.duration, step), trajectory.duration]
+        return np.array([trajectory.at_time(t)[0] for t in times])

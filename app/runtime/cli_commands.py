@@ -9,7 +9,7 @@ from pathlib import Path
 
 import yaml
 
-from app.config import REPO_ROOT, Config
+from app.config import REPO_ROOT, Config, require_calibration
 from app.runtime.episode import EpisodeRunner, connect_hardware, write_config
 from app.runtime.session import SimWorld, build_engine, summarize, tune_key, tune_num_urgent
 from app.runtime.tune_u import store_cached
@@ -26,6 +26,7 @@ def _runs_dir(cfg: Config, override: str | None) -> Path:
 
 
 def run_episode_command(cfg: Config, args) -> int:
+    require_calibration(cfg)
     loaded = None
     if not args.sleeping_policy and not cfg.policy.remote:
         from app.policy.loading import load_policy

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DEFAULT_CONFIG, REPO_ROOT, Config, dump_yaml, load_config
+from app.config import DEFAULT_CONFIG, REPO_ROOT, Config, dump_yaml, load_config, require_calibration
 from app.control.safety import SafetyViolation
 from app.errors import StopSignal, UserError
 from app.logging.records import RunDir, checkpoint_identity, code_version
@@ -193,6 +193,7 @@ def run_task_command(args) -> int:
         if args.mode:
             overrides.append(f"uad.mode={args.mode}")
         cfg = load_config(args.config, overrides)
+        require_calibration(cfg)  # a resumed run passed this when it started, with the values it keeps
         mock = args.mock
         target = args.episodes if args.episodes is not None else DEFAULT_EPISODES
         run = None

@@ -1,4 +1,7 @@
+
 """Safety checks (property and fault-injection tests) and the slow set-up move."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -50,7 +53,7 @@ def test_step_beyond_velocity_limit_and_workspace_are_refused():
     with pytest.raises(SafetyViolation, match="tool speed"):
         c.check(HOME + [step * 0.99, 0, 0, 0, 0, 0], HOME)  # joint1 at full speed moves the tool too fast
     low = KIN.fk(HOME).translation
-    tight = SafetyLimits(LIMITS.lower_rad, LIMITS.upper_rad, LIMITS.max_velocity_rad_s, low + 0.01, low + 0.2, 0.5)
+    tight = dataclasses.replace(LIMITS, workspace_min_m=low + 0.01, workspace_max_m=low + 0.2)
     with pytest.raises(SafetyViolation, match="workspace box"):
         SafetyChecker(tight, KIN, 0.008).check(HOME, None)
 

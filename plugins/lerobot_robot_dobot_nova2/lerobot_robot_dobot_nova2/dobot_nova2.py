@@ -25,7 +25,7 @@ from lerobot.cameras.utils import make_cameras_from_configs
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
-from app.config import Config, load_config, validate
+from app.config import Config, load_config, require_calibration, validate
 from app.logging.recorder import action_names
 from app.runtime.action_stream import ActionStream
 from app.runtime.episode import Hardware, connect_hardware, state_names, state_vector
@@ -43,6 +43,7 @@ def deployment_config(config: DobotNova2Config) -> Config:
         if value is not None:
             sets.append(f"robot.{key}={value}")
     cfg = load_config(config.config, sets)
+    require_calibration(cfg)
     p = cfg.policy
     features = p.features
     if config.cameras:  # LeRobot's cameras replace the config's

@@ -1,0 +1,214 @@
+"""Properties of the safety checker, the streamer and the braking margin, as hypothesis tests.
+
+The test suite runs each with a few hundred examples; ``nova-uad bench safety`` runs them with
+100,000 and more (:func:`run_all`). Every expectation is computed here independently of the code it
+checks (limits from the config, positions by FK), so a property cannot pass by agreeing with a bug.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.configuration import set_hypothesis_home_dir
+
+from app.config import CONFIG_DIR, Config, load_config
+from app.control.kinematics import IKError, Nova2Kinematics
+from app.control.motion import MotionController, make_streamer
+from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
+
+TOLERANCE = 1e-6  # rounding of sampled positions and finite differences
+BRAKE_TICKS = 1000  # 8 s: far more than any stop within the limits needs
+
+finite = st.floats(-10, 10, allow_nan=False, width=64)
+any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+target = st.one_of(
+    st.none(),  # a missing action
+    st.lists(finite, min_size=6, max_size=6).map(np.array),  # random, out of range, huge jumps
+    st.just(np.full(6, np.nan)),
+    st.just(np.array([np.inf, 0, 0, 0, 0, 0])),
+)
+
+
+def sim_config(speed_scale: float = 1.0) -> Config:
+    return load_config(CONFIG_DIR / "sim.yaml", [f"safety.speed_scale={speed_scale}"])
+
+
+@dataclass
+class Setup:
+    cfg: Config
+    kinematics: Nova2Kinematics
+    limits: SafetyLimits
+    home: np.ndarray
+
+
+_setups: dict[float, Setup] = {}
+
+
+def setup(speed_scale: float = 1.0) -> Setup:
+    if speed_scale not in _setups:
+        cfg = sim_config(speed_scale)
+        _setups[speed_scale] = Setup(cfg, Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad),
+                                     SafetyLimits.from_config(cfg), np.array(cfg.robot.home_joints_rad))  # fmt: skip
+    return _setups[speed_scale]
+
+
+def inside(s: Setup, q: np.ndarray, limits: SafetyLimits | None = None) -> bool:
+    """The tool in the box and the elbow, wrist and flange above the table (computed here by FK)."""
+    lim = limits or s.limits
+    tool, links = s.kinematics.points(q)
+    floor = lim.table_z_m + lim.link_clearance_m
+    return bool(np.all(tool >= lim.workspace_min_m - TOLERANCE) and np.all(tool <= lim.workspace_max_m + TOLERANCE)
+                and np.all(links[:, 2] >= floor - TOLERANCE))  # fmt: skip
+
+
+def assert_within_limits(commands: np.ndarray, limits: SafetyLimits, period: float, speed_fraction=1.0) -> None:
+    v = np.diff(commands, axis=0) / period
+    a = np.diff(commands, n=2, axis=0) / period**2
+    j = np.diff(commands, n=3, axis=0) / period**3
+    assert np.all(commands >= limits.lower_rad - TOLERANCE) and np.all(commands <= limits.upper_rad + TOLERANCE)
+    assert np.all(np.abs(v) <= limits.max_velocity_rad_s * speed_fraction * (1 + TOLERANCE) + 1e-6), "velocity"
+    assert np.all(np.abs(a) <= limits.max_acceleration_rad_s2 * speed_fraction * (1 + TOLERANCE) + 1e-4), "accel"
+    assert np.all(np.abs(j) <= limits.max_jerk_rad_s3 * speed_fraction * (1 + TOLERANCE) + 1e-2), "jerk"
+
+
+# ------------------------------------------------------------------------------------------------ properties
+def checker_passes_only_safe_commands(command: list, prev_offset: list, scale: float) -> None:
+    """Whatever the checker lets through is finite, inside the joint limits less the margin, one velocity-
+    limited step from the previous command, in the box, above the table and below the tool speed."""
+    s = setup(scale)
+    q, prev = np.array(command), s.home + np.array(prev_offset)
+    try:
+        SafetyChecker(s.limits, s.kinematics, s.cfg.robot.servo_period_s).check(q, prev)
+    except SafetyViolation:
+        return
+    period = s.cfg.robot.servo_period_s
+    base = sim_config()
+    assert np.all(np.isfinite(q))
+    assert np.all(q >= s.limits.lower_rad) and np.all(q <= s.limits.upper_rad)
+    assert np.all(np.abs(q - prev) <= np.asarray(base.robot.max_velocity_rad_s) * scale * period * (1 + TOLERANCE))
+    assert inside(s, q)
+    speed = np.linalg.norm(s.kinematics.fk(q).translation - s.kinematics.fk(prev).translation) / period
+    assert speed <= base.safety.max_tool_speed_m_s * scale * (1 + TOLERANCE)
+
+
+def streamer_holds_its_limits(targets: list, start: list, scale: float) -> None:
+    """Any sequence of targets (missing, out of range, non-finite, huge jumps) is streamed within the scaled
+    velocity, acceleration, jerk and joint limits, and holding ends at rest."""
+    s = setup(scale)
+    streamer = make_streamer(s.cfg, s.limits)
+    streamer.reset(np.clip(np.array(start), s.limits.lower_rad, s.limits.upper_rad))
+    steps = round(1.0 / s.cfg.policy.action_rate_hz / s.cfg.robot.servo_period_s)
+    commands = [streamer.position]
+    for i, t in enumerate(targets):
+        following = targets[i + 1] if i + 1 < len(targets) else None
+        if t is None:
+            streamer.hold()
+        else:
+            streamer.set_target(t, following)
+        commands.extend(streamer.step() for _ in range(steps))
+    streamer.hold()
+    for _ in range(BRAKE_TICKS):
+        commands.append(streamer.step())
+        if streamer.at_rest:
+            break
+    assert streamer.at_rest
+    assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
+
+
+def braking_margin_keeps_the_arm_inside(direction: list, speed: float, half_sizes: list, scale: float) -> None:
+    """The tool streamed at ``speed`` towards a face of a box around it stops early enough to rest inside:
+    every command sent, the whole stop and the rest position are in the box and above the table."""
+    s = setup(scale)
+    d = np.array(direction)
+    if np.linalg.norm(d) < 1e-3:
+        return
+    d /= np.linalg.norm(d)
+    tool = s.kinematics.fk(s.home).translation
+    box = (tuple(tool - np.array(half_sizes)), tuple(tool + np.array(half_sizes)))
+    cfg = dataclasses.replace(s.cfg, safety=dataclasses.replace(s.cfg.safety, workspace_box_m=box))
+    limits = SafetyLimits.from_config(cfg)
+    motion = MotionController(cfg, s.kinematics)
+    motion.reset(s.home)
+    motion.start_chunk(s.home)
+    period, action_period = cfg.robot.servo_period_s, 1.0 / cfg.policy.action_rate_hz
+    sent, stopped = [s.home], False
+    next_action, tick_time, i = 0.0, 0.0, 0
+    while tick_time < 3.0 and not stopped:
+        if tick_time >= next_action:
+            i += 1
+            action = np.concatenate([d * speed * scale * action_period * i, np.zeros(3), [0.5]])
+            following = np.concatenate([d * speed * scale * action_period * (i + 1), np.zeros(3), [0.5]])
+            try:
+                motion.push_action(action, following)
+            except (SafetyViolation, IKError):
+                stopped = True  # IK or planning refused: the servo loop stops, as below
+            next_action += action_period
+        try:
+            sent.append(motion.tick())
+        except SafetyViolation:
+            stopped = True
+        tick_time += period
+    motion.hold()
+    for _ in range(BRAKE_TICKS):  # the servo loop's controlled stop: every command still checked
+        if motion.streamer.at_rest:
+            break
+        sent.append(motion.tick())
+    assert motion.streamer.at_rest
+    for q in sent:
+        assert inside(s, q, limits), f"{np.round(s.kinematics.fk(q).translation, 4)} outside {box}"
+
+
+PROPERTIES = {
+    "checker passes only safe commands": (
+        checker_passes_only_safe_commands,
+        (st.lists(any_float, min_size=6, max_size=6), st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6))),
+    "streamer holds its limits": (
+        streamer_holds_its_limits,
+        (st.lists(target, min_size=1, max_size=12), st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))),
+    "braking margin keeps the arm inside": (
+        braking_margin_keeps_the_arm_inside,
+        (st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.05, 0.45),
+         st.lists(st.floats(0.02, 0.15), min_size=3, max_size=3))),
+}  # fmt: skip
+SCALES = st.sampled_from([1.0, 0.5, 0.25])
+
+
+def hypothesis_test(name: str, examples: int):
+    """The property as a hypothesis test of ``examples`` examples (no example database is written)."""
+    prop, strategies = PROPERTIES[name]
+    configured = settings(max_examples=examples, deadline=None, database=None,
+                          suppress_health_check=list(HealthCheck))  # fmt: skip
+    return configured(given(*strategies, SCALES)(prop))
+
+
+def run_all(examples: int, margin_examples: int, out=print) -> int:
+    """Run every property (the braking margin, which streams seconds of motion, with fewer examples); the
+    number of properties that failed."""
+    with tempfile.TemporaryDirectory(prefix="nova-uad-hypothesis-") as home:
+        set_hypothesis_home_dir(home)  # hypothesis keeps its caches there, never in the current directory
+        try:
+            return _run_all(examples, margin_examples, out)
+        finally:
+            set_hypothesis_home_dir(None)
+
+
+def _run_all(examples: int, margin_examples: int, out) -> int:
+    failed = 0
+    out(f"{'property':40s} {'examples':>9s} {'seconds':>8s}  result")
+    for name in PROPERTIES:
+        n = margin_examples if name.startswith("braking") else examples
+        start = time.monotonic()
+        try:
+            hypothesis_test(name, n)()
+            result = "passed"
+        except Exception as exc:  # the falsifying example is printed by hypothesis above
+            failed += 1
+            result = f"FAILED: {exc}"
+        out(f"{name:40s} {n:9d} {time.monotonic() - start:8.1f}  {result}")
+    return failed
