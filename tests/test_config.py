@@ -144,3 +144,37 @@ def test_cli_validate_missing_file():
 def test_a_state_component_of_the_wrong_size_is_refused():
     with pytest.raises(ConfigError, match=r"policy.features.state\[0\].size: tool_position has 3 values, not 2"):
         load_config(CONFIG_DIR / "sim.yaml", ["policy.features.state=[{name: tool_position, size: 2, unit: m}]"])
+
+
+@pytest.mark.parametrize("scale", ["0", "-0.5", "1.5"])
+def test_speed_scale_outside_zero_to_one_is_refused(scale):
+    with pytest.raises(ConfigError, match="safety.speed_scale"):
+        load_config(CONFIG_DIR / "sim.yaml", [f"safety.speed_scale={scale}"])
+
+
+def test_real_config_runs_no_policy_until_tool_offset_and_box_come_from_calibration(tmp_path):
+    from app.config import calibration_refusal
+
+    real = CONFIG_DIR / "real.yaml"
+    cfg = load_config(real, calibration_dir=tmp_path)
+    assert cfg.safety.speed_scale == 0.25
+    reason = calibration_refusal(cfg)
+    assert "robot.tool_offset" in reason and "safety.workspace_box_m" in reason
+    (tmp_path / "nova2-lab.yaml").write_text(
+        "robot:\n  tool_offset: {translation_m: [0, 0, 0.15], rotation_axis_angle_rad: [0, 0, 0]}\n"
+        "safety:\n  workspace_box_m: [[0.2, -0.3, 0.02], [0.6, 0.3, 0.5]]\n"
+    )
+    assert calibration_refusal(load_config(real, calibration_dir=tmp_path)) is None
+    overridden = load_config(real, ["safety.workspace_box_m=[[0, 0, 0], [1, 1, 1]]"], calibration_dir=tmp_path)
+    assert "safety.workspace_box_m" in calibration_refusal(overridden)
+    assert calibration_refusal(load_config(CONFIG_DIR / "sim.yaml")) is None
+
+
+def test_episode_on_the_uncalibrated_real_config_is_refused_in_one_line():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "episode", "--config", str(CONFIG_DIR / "real.yaml")],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and "safety.require_calibration" in proc.stderr

@@ -191,7 +191,10 @@ def test_ik_failure_and_safety_violation_stop_the_arm(tmp_path, monkeypatch):
         [float(v) for v in home + 0.004],
     ]  # SleepingEngine moves 1 mm per action: leaves it soon
     result, snapshot = run_episode(tmp_path, sim_cfg(**{"safety.workspace_box_m": str(box)}), seconds=4.0)
-    assert_stopped(result, snapshot, "workspace box", at_rest=False)
+    # Stopped early enough that braking within the limits ends inside the box (the braking margin).
+    assert_stopped(result, snapshot, "braking from here: tool position")
+    rest = kin.fk(np.array(snapshot["q"])).translation
+    assert np.all(rest >= np.array(box[0])) and np.all(rest <= np.array(box[1])), rest
 
 
 def test_full_disk_stops_the_episode(tmp_path, monkeypatch):
