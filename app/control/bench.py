@@ -33,7 +33,7 @@ def run_control_bench(cfg: Config, ticks: int) -> dict:
         a[list(layout.rotation)] = [0.0, 0.0, 0.1 * np.sin(phase[i])]
         return a
 
-    ik_ns, replan_ns, ruckig_ns, tick_ns = [], [], [], []
+    ik_ns, replan_ns, ruckig_ns, margin_ns, tick_ns = [], [], [], [], []
     streamer, converter, safety = motion.streamer, motion.converter, motion.safety
     previous = home
     for k in range(ticks):
@@ -49,6 +49,10 @@ def run_control_bench(cfg: Config, ticks: int) -> dict:
         q = streamer.step()
         ruckig_ns.append(time.perf_counter_ns() - sample)
         safety.check(q, previous)
+        sample = time.perf_counter_ns()  # the braking margin, as checked_step runs it
+        if not streamer.holding and safety.stopping_violation(q, streamer.braking()):
+            raise RuntimeError("bench control: the benchmark motion left the workspace box")
+        margin_ns.append(time.perf_counter_ns() - sample)
         previous = q
         tick_ns.append(time.perf_counter_ns() - start)
 
@@ -62,6 +66,7 @@ def run_control_bench(cfg: Config, ticks: int) -> dict:
         "ik_warm_start": _stats(ik_ns),
         "ruckig_update": _stats(ruckig_ns),
         "ruckig_replan": _stats(replan_ns),
+        "braking_margin": _stats(margin_ns),
         "full_tick": _stats(tick_ns),
         "full_tick_target_p99_us": 500.0,
     }
@@ -73,7 +78,7 @@ def main_control_bench(args, cfg: Config) -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(f"bench control: {result['ticks']} ticks at a {result['servo_period_ms']:.0f} ms servo period")
-    for name in ("ik_warm_start", "ruckig_update", "ruckig_replan", "full_tick"):
+    for name in ("ik_warm_start", "ruckig_update", "ruckig_replan", "braking_margin", "full_tick"):
         s = result[name]
         print(f"  {name:<14} median {s['median_us']:7.1f} us   p99 {s['p99_us']:7.1f} us   max {s['max_us']:7.1f} us")
     ok = result["full_tick"]["p99_us"] < result["full_tick_target_p99_us"]

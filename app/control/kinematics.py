@@ -44,6 +44,11 @@ class Nova2Kinematics:
             pin.Frame(TOOL_FRAME, parent.parentJoint, flange, parent.placement * placement, pin.FrameType.OP_FRAME)
         )
         self._link_frames = [self.model.getFrameId(name) for name in LINK_POINTS.values()]
+        # reach_m[j]: no checked point (elbow, wrist, flange, tool) is further than this from joint j+1's axis
+        # (the chain's lengths from that joint to the tool point, added up).
+        lengths = [np.linalg.norm(self.model.jointPlacements[k].translation) for k in range(2, self.model.njoints)]
+        tool_length = float(np.linalg.norm(self.model.frames[self.tool_frame].placement.translation))
+        self.reach_m = np.array([sum(lengths[j:]) + tool_length for j in range(self.model.nq)])
         self.data = self.model.createData()
         if joint_limits_rad is None:
             self.lower = self.model.lowerPositionLimit.copy()

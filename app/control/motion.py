@@ -48,7 +48,7 @@ def checked_step(streamer: ServoStreamer, safety: SafetyChecker, previous: np.nd
     q = streamer.step()
     safety.check(q, previous)
     if not streamer.holding:  # a stop under way was checked when it began
-        reason = safety.stopping_violation(streamer.braking_path())
+        reason = safety.stopping_violation(q, streamer.braking())
         if reason:
             streamer.restore_state(saved)
             raise SafetyViolation(f"{reason}: stopping now, early enough to stay inside")

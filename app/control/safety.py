@@ -71,6 +71,7 @@ class SafetyChecker:
         self.kinematics = kinematics
         self.period_s = period_s
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (command, tool position): one fk per cycle
+        self._points: tuple | None = None  # (command, tool, links) of the last command checked
 
     def check(self, q_cmd: np.ndarray, q_prev: np.ndarray | None) -> None:
         lim = self.limits
@@ -84,6 +85,7 @@ class SafetyChecker:
                 f"joint{j + 1} command {q[j]:.4f} rad outside [{lim.lower_rad[j]:.4f}, {lim.upper_rad[j]:.4f}]"
             )
         position, links = self.kinematics.points(q)
+        self._points = (q.copy(), position, links)
         reason = self._place_violation(position, links)
         if reason:
             raise SafetyViolation(reason)
@@ -117,11 +119,29 @@ class SafetyChecker:
                     f"plus {lim.link_clearance_m} m clearance")  # fmt: skip
         return None
 
-    def stopping_violation(self, path: np.ndarray) -> str | None:
-        """What would leave the box or come down to the table if braking started now (``path``: the
-        braking trajectory's joint positions, the last one where the arm comes to rest), or None."""
-        for q in path:
+    def stopping_violation(self, q_now: np.ndarray, braking) -> str | None:
+        """What would leave the box or come down to the table if braking started at ``q_now`` (``braking``:
+        the streamer's :meth:`~app.control.streamer.ServoStreamer.braking`), or None. No point of the arm moves
+        further while stopping than the sum over joints of travel times reach, so the path is sampled only
+        when that bound exceeds the clearance left."""
+        if braking is None:
+            return None
+        travel, path = braking
+        cached = self._points
+        if cached is not None and np.array_equal(cached[0], q_now):
+            tool, links = cached[1:]
+        else:
+            tool, links = self.kinematics.points(q_now)
+        if float(self.kinematics.reach_m @ travel) < self._clearance(tool, links):
+            return None
+        for q in path():
             reason = self._place_violation(*self.kinematics.points(q))
             if reason:
                 return f"braking from here: {reason}"
         return None
+
+    def _clearance(self, tool: np.ndarray, links: np.ndarray) -> float:
+        """How far the tool is from the box's faces and the links from the table's clearance, the nearest."""
+        lim = self.limits
+        box = min(float((tool - lim.workspace_min_m).min()), float((lim.workspace_max_m - tool).min()))
+        return min(box, float(links[:, 2].min() - lim.table_z_m - lim.link_clearance_m))

@@ -12,6 +12,8 @@ checked before it is followed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
 
@@ -199,12 +201,13 @@ class ServoStreamer:
         inp.current_position, inp.current_velocity, inp.current_acceleration, self._segment_steps = state
         self._hold()
 
-    def braking_path(self, every_steps: int = BRAKING_SAMPLE_STEPS) -> np.ndarray:
-        """Joint positions along the stop that would start from the current state (every ``every_steps`` servo
-        periods, the last where the arm comes to rest), within the same limits as the stream."""
+    def braking(self) -> tuple[np.ndarray, Callable[[], np.ndarray]] | None:
+        """The stop that would start from the current state, within the stream's limits: (a bound on each
+        joint's travel while stopping, a function sampling its positions every ``BRAKING_SAMPLE_STEPS`` servo
+        periods, the last where the arm comes to rest); None when already at rest."""
         inp = self._inp
         if np.all(np.abs(inp.current_velocity) < 1e-9) and np.all(np.abs(inp.current_acceleration) < 1e-9):
-            return np.array([inp.current_position])
+            return None
         brake = InputParameter(DOFS)
         brake.control_interface = ControlInterface.Velocity
         brake.current_position, brake.current_velocity = inp.current_position, inp.current_velocity
@@ -215,6 +218,15 @@ class ServoStreamer:
         trajectory = Trajectory(DOFS)
         if self._brake_otg.calculate(brake, trajectory) not in (Result.Working, Result.Finished):
             raise SafetyViolation("no braking trajectory from the current state")
-        step = every_steps * self.servo_period_s
-        times = [*np.arange(step, trajectory.duration, step), trajectory.duration]
-        return np.array([trajectory.at_time(t)[0] for t in times])
+        # No joint is faster during the stop than its speed now plus what its acceleration still adds before the
+        # jerk limit takes it to zero, so that speed for the stop's duration bounds its travel. (Ruckig's
+        # position_extrema is not used: it reports 0 as an extremum of some braking profiles.)
+        v, a = np.abs(np.asarray(inp.current_velocity)), np.abs(np.asarray(inp.current_acceleration))
+        travel = (v + a**2 / (2.0 * np.asarray(inp.max_jerk))) * trajectory.duration
+        step = BRAKING_SAMPLE_STEPS * self.servo_period_s
+
+        def path() -> np.ndarray:
+            times = [*np.arange(step, trajectory.duration, step), trajectory.duration]
+            return np.array([trajectory.at_time(t)[0] for t in times])
+
+        return travel, path
