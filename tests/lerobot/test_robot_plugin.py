@@ -126,14 +126,15 @@ def test_a_jump_is_smoothed_within_the_limits_not_sent_as_one_servoj(robot, cont
     assert tool_of(controller.snapshot()["q"])[0] == pytest.approx(obs["x_m"] + 0.15, abs=2e-3)
 
 
-def test_an_action_outside_the_workspace_box_ends_in_stop_and_refuses_further_actions(robot, controller):
+def test_an_action_below_the_box_floor_ends_in_stop_before_it_and_refuses_further_actions(robot, controller):
     obs = robot.get_observation()
     box_min_z = robot.deployment.safety.workspace_box_m[0][2]
     send_for(robot, pose_action(obs, dz=box_min_z - obs["z_m"] - 0.05), 10.0)  # 5 cm below the box floor
     time.sleep(0.2)
-    assert "workspace box" in (robot.stop_reason or "")
+    # stopped where braking still ends above the floor (the flange keeps its clearance above the table first)
+    assert "braking from here" in (robot.stop_reason or ""), robot.stop_reason
     assert controller.arrivals("stop"), "Stop() never reached the controller"
-    with pytest.raises(StreamStopped, match="workspace box"):
+    with pytest.raises(StreamStopped, match="braking from here"):
         robot.send_action(pose_action(obs))
     for t in servoj_targets(controller):
         q = np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]])
