@@ -116,6 +116,9 @@ def test_bad_input_gives_one_line(args, message):
 def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tmp_path):
     real = [*CLI, "run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
     proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "safety.require_calibration" in proc.stderr  # no tool offset or box yet
+    real += ["--set", "safety.require_calibration=false"]  # as if calibrated: the instruction's turn
+    proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "unverified" in proc.stderr
     # real.yaml pointed at a mock on loopback, with the sim's cameras and gripper, to reach the question.
     with MockProcess(MockSettings()) as mock:
