@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import REPO_ROOT, Config, GripperConfig, PolicyConfig, RobotConfig
+from app.config import REPO_ROOT, Config, GripperConfig, PolicyConfig, RobotConfig, calibration_refusal
 from drivers.gripper.doctor import check_canopen_gripper
 
 LEROBOT_VERSION = "0.6.1"
@@ -279,6 +279,15 @@ def check_realtime() -> Check:
                  required=False)  # fmt: skip
 
 
+def check_calibration(cfg: Config) -> Check:
+    reason = calibration_refusal(cfg)
+    if reason:
+        return Check("calibration", False, reason)
+    s = cfg.safety
+    needed = "required, from this arm's calibration" if s.require_calibration else "not required by this config"
+    return Check("calibration", True, f"tool offset and workspace box {needed}; speed_scale {s.speed_scale}")
+
+
 def run_checks(cfg: Config, timeout_s: float = 1.0) -> list[Check]:
     r = cfg.robot
     checks = [check_python(), check_torch(cfg.policy.device), check_lerobot()]
@@ -291,6 +300,7 @@ def run_checks(cfg: Config, timeout_s: float = 1.0) -> list[Check]:
     checks += check_canopen_gripper(cfg.gripper, timeout_s)
     checks.append(check_disk(cfg.logging.run_dir))
     checks.append(check_realtime())
+    checks.append(check_calibration(cfg))
     return checks
 
 

@@ -67,7 +67,7 @@ def test_doctor_mock_starts_the_simulator_and_reads_mode_errors_and_feedback(tin
     assert "answers RobotMode() -> 4 DISABLED" in proc.stdout
     assert "PASS  robot error state: mode DISABLED, no alarms" in proc.stdout
     assert "valid packet, robot type 101 (Nova 2)" in proc.stdout
-    for name in ("checkpoint", "tokenizer", "CAN interface", "camera front", "camera wrist", "disk"):
+    for name in ("checkpoint", "tokenizer", "CAN interface", "camera front", "camera wrist", "disk", "calibration"):
         assert f"PASS  {name}: " in proc.stdout
     assert "delivers 224x224 as configured" in proc.stdout
 
@@ -84,6 +84,7 @@ def test_real_config_names_every_missing_piece_and_the_closed_robot_quickly(clos
     assert "FAIL  camera front: /dev/v4l/by-id/usb-Intel_R__RealSense_TM__Depth_Camera_455_SERIAL" in out
     assert f"FAIL  robot dashboard: dashboard 127.0.0.1:{closed_port}: cannot connect" in out
     assert "nova-uad doctor --mock" in out  # the loopback hint
+    assert "FAIL  calibration: safety.require_calibration: robot.tool_offset" in out
     assert time.monotonic() - start < 60  # no check waits for an OS-level timeout
 
 
