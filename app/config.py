@@ -3,15 +3,20 @@
 A config file is a mapping with the sections below; it may name a parent with
 ``extends: other.yaml`` (resolved relative to the file).  After the file chain the loader
 applies the per-robot calibration overlay ``configs/calibration/<robot.id>.yaml`` (when it
-exists), then ``--set key.path=value`` overrides.  Every quantity is SI with the unit in the
-key's name.  Any problem raises :class:`ConfigError` whose message is one line naming the
-source, the key path, the bad value and what is allowed.  Validation never touches the network.
+exists), then ``--set key.path=value`` overrides.  A relative path in a file (:data:`PATH_KEYS`,
+a camera's file source) is taken relative to that file's directory, one given with ``--set`` (or
+left at its code default) relative to the current directory: a loaded config holds absolute
+paths only, so a run's written ``config.yaml`` loads the same from any directory.  Every
+quantity is SI with the unit in the key's name.  Any problem raises :class:`ConfigError` whose
+message is one line naming the source, the key path, the bad value and what is allowed.
+Validation never touches the network.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import types
 import typing
@@ -120,7 +125,7 @@ class CanopenGripperConfig:
     ``force_index`` object in per mille, CiA 402's 0x6072 max torque unless the vendor names another).
     """
 
-    eds_file: str = "drivers/gripper/generic_cia402_gripper.eds"  # relative: to the repository root
+    eds_file: str = str(REPO_ROOT / "drivers" / "gripper" / "generic_cia402_gripper.eds")  # the bundled generic EDS
     heartbeat_period_s: float = field(default=0.05, metadata=_check(0.001, 65.0))  # written to the node's 0x1017
     heartbeat_timeout_s: float = field(default=0.25, metadata=_check(0.0, 65.0, lo_open=True))
     stroke_raw: tuple[int, int] | None = None  # [closed, open] raw positions; null: 0x607D [min, max]
@@ -143,8 +148,7 @@ class GripperConfig:
     canopen: CanopenGripperConfig = CanopenGripperConfig()
 
     def eds_path(self) -> Path:
-        path = Path(self.canopen.eds_file)
-        return path if path.is_absolute() else REPO_ROOT / path
+        return Path(absolute_path(self.canopen.eds_file))
 
 
 def _validate_gripper(g: GripperConfig, refuse) -> None:
@@ -304,9 +308,13 @@ class RemoteConfig:
 
 @dataclass(frozen=True)
 class LoggingConfig:
-    run_dir: str = "runs"
+    run_dir: str | None = None  # null: runs/ in the current directory
     rerun: bool = True
     camera_rate_hz: float = field(default=10.0, metadata=_check(0.0, 120.0, lo_open=True))
+
+    def runs_path(self) -> Path:
+        """The folder runs go under: ``run_dir``, else ``runs/`` in the current directory."""
+        return Path(absolute_path(self.run_dir)) if self.run_dir else Path.cwd() / "runs"
 
 
 @dataclass(frozen=True)
@@ -323,6 +331,83 @@ class Config:
     remote: RemoteConfig = RemoteConfig()
     # Where each top-level key came from, for messages; not part of the config's meaning.
     sources: tuple[str, ...] = field(default=(), compare=False, repr=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Paths
+
+# Keys whose value is a file or directory. A relative value is taken relative to the directory of the file
+# that sets it; from --set (or a code default), relative to the current directory.
+PATH_KEYS = (
+    "policy.checkpoint_dir",
+    "policy.tokenizer_dir",
+    "gripper.canopen.eds_file",
+    "remote.tls_cert",
+    "remote.tls_key",
+    "logging.run_dir",
+)
+
+
+def absolute_path(value: str | os.PathLike, base: str | os.PathLike | None = None) -> str:
+    """``value`` (``~`` expanded) as an absolute, normalised path; relative to ``base`` (default: the cwd)."""
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        path = Path(base if base is not None else Path.cwd()) / path
+    return os.path.normpath(path)
+
+
+def _is_file_source(source: Any) -> bool:
+    """A camera source that names a file (a video, a device node), not ``synthetic`` or an index."""
+    return isinstance(source, str) and bool(source) and source != "synthetic" and not source.isdigit()
+
+
+def _anchor_paths(data: dict, base: Path) -> dict:
+    """A copy of one file's (or one --set's) mapping with its relative paths made absolute against ``base``."""
+    out = dict(data)
+    for key in PATH_KEYS:
+        section, *rest = key.split(".")
+        out[section] = _anchor_key(out.get(section), rest, base)
+        if out[section] is None and section not in data:
+            del out[section]
+    cameras = out.get("cameras")
+    if isinstance(cameras, list):
+        out["cameras"] = [
+            {**cam, "source": absolute_path(cam["source"], base)}
+            if isinstance(cam, dict) and _is_file_source(cam.get("source"))
+            else cam
+            for cam in cameras
+        ]
+    return out
+
+
+def _anchor_key(node: Any, parts: list[str], base: Path) -> Any:
+    if not parts:
+        return absolute_path(node, base) if isinstance(node, str) and node else node
+    if not isinstance(node, dict) or parts[0] not in node:
+        return node
+    return {**node, parts[0]: _anchor_key(node[parts[0]], parts[1:], base)}
+
+
+def _absolute_defaults(cfg: Config) -> Config:
+    """Path keys no file or --set gave keep their code default; a relative one is taken from the current directory."""
+    sections = {}
+    for key in PATH_KEYS:
+        parts = key.split(".")
+        holder = cfg
+        for part in parts[:-1]:
+            holder = getattr(holder, part)
+        value = getattr(holder, parts[-1])
+        if isinstance(value, str) and not Path(value).is_absolute():
+            sections[key] = absolute_path(value)
+    for key, value in sections.items():
+        cfg = _replace_path(cfg, key.split("."), value)
+    return cfg
+
+
+def _replace_path(obj: Any, parts: list[str], value: Any) -> Any:
+    if len(parts) == 1:
+        return dataclasses.replace(obj, **{parts[0]: value})
+    return dataclasses.replace(obj, **{parts[0]: _replace_path(getattr(obj, parts[0]), parts[1:], value)})
 
 
 # --------------------------------------------------------------------------------------------
@@ -381,7 +466,7 @@ def _load_chain(path: Path, origins: dict, seen: tuple[Path, ...] = ()) -> dict:
         if not isinstance(parent, str):
             raise ConfigError(f"{path}: extends: must be a file name, got {parent!r}")
         base = _load_chain(path.parent / parent, origins, seen + (path,))
-    return _merge(base, data, origins, str(path))
+    return _merge(base, _anchor_paths(data, path.parent), origins, str(path))
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -424,10 +509,11 @@ def load_config(
 
     for text in overrides:
         key, value = parse_override(text)
-        data = _merge(data, _nest(key, value), origins, "--set")
+        data = _merge(data, _anchor_paths(_nest(key, value), Path.cwd()), origins, "--set")
 
     cfg = _build(Config, data, "", origins, str(path.resolve()))
     cfg = dataclasses.replace(cfg, cameras=_bound_cameras(cfg), sources=tuple(sorted(set(origins.values()))))
+    cfg = _absolute_defaults(cfg)
     validate(cfg, origins, str(path.resolve()))
     return cfg
 

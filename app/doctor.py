@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import REPO_ROOT, Config, GripperConfig, PolicyConfig, RobotConfig
+from app.config import Config, GripperConfig, PolicyConfig, RobotConfig
 from drivers.gripper.doctor import check_canopen_gripper
 
 LEROBOT_VERSION = "0.6.1"
@@ -74,8 +74,8 @@ def check_checkpoint(policy: PolicyConfig) -> Check:
     ckpt = resolve(policy.checkpoint_dir)
     if not ckpt.is_dir():
         hint = ""
-        if not Path(policy.checkpoint_dir).is_absolute():  # a repo-local path: most likely the sim's tiny model
-            hint = "; for the simulation model run `nova-uad make-tiny-policy models/tiny-pi05`"
+        if ckpt.name == "tiny-pi05":  # most likely the sim's tiny model, not made yet
+            hint = f"; for the simulation model run `nova-uad make-tiny-policy {ckpt}`"
         return Check("checkpoint", False, f"{ckpt}: no such directory (policy.checkpoint_dir{hint})")
     missing = [name for name in REQUIRED_FILES if not (ckpt / name).is_file()]
     if missing:
@@ -244,10 +244,7 @@ def check_port(label: str, host: str, port: int, timeout_s: float) -> Check:
     return Check(label, True, f"{host}:{port} accepts a connection (nothing is sent to the motion port)")
 
 
-def check_disk(run_dir: str) -> Check:
-    path = Path(run_dir)
-    if not path.is_absolute():
-        path = REPO_ROOT / path
+def check_disk(path: Path) -> Check:
     probe = path
     while not probe.exists():
         probe = probe.parent
@@ -289,7 +286,7 @@ def run_checks(cfg: Config, timeout_s: float = 1.0) -> list[Check]:
     if r.firmware == "v3":
         checks.append(check_port("robot motion (V3)", r.address, r.motion_port, timeout_s))
     checks += check_canopen_gripper(cfg.gripper, timeout_s)
-    checks.append(check_disk(cfg.logging.run_dir))
+    checks.append(check_disk(cfg.logging.runs_path()))
     checks.append(check_realtime())
     return checks
 

@@ -1,6 +1,8 @@
 # nova-uad base config: every key the application reads, with its default.
 # Units are SI and named in the key (m, rad, s, Hz). Other configs `extends:` this file and
 # override only what differs. Validate with: nova-uad config validate FILE
+# A relative path in a config file is relative to that file's directory (here: configs/);
+# one given with --set, relative to the current directory.
 
 robot:
   id: nova2                    # names the calibration overlay configs/calibration/<id>.yaml
@@ -44,7 +46,7 @@ gripper:
   reply_timeout_s: 0.1         # longest wait for an SDO answer or set-point acknowledge; oldest status PDO accepted
   tool_do_index: 1             # kind tool_do: the tool digital output that closes the gripper
   canopen:                     # kind canopen: CiA 402 profile position mode through the `canopen` library
-    eds_file: drivers/gripper/generic_cia402_gripper.eds  # your gripper's EDS/DCF (relative: to the repo root)
+    eds_file: ../drivers/gripper/generic_cia402_gripper.eds  # your gripper's EDS/DCF (relative: to this file)
     heartbeat_period_s: 0.05   # written to the node's producer heartbeat time 0x1017
     heartbeat_timeout_s: 0.25  # no heartbeat for this long: the gripper worker reports an error
     stroke_raw: null           # [closed, open] raw positions; null: software position limits 0x607D [min, max]
@@ -54,8 +56,8 @@ gripper:
     holding_statusword_bit: 11 # statusword bit set while an object is held (402: internal limit active)
 
 policy:
-  checkpoint_dir: models/tiny-pi05       # local directory of a saved PI05Policy (never downloaded)
-  tokenizer_dir: models/tiny-pi05/tokenizer
+  checkpoint_dir: ../models/tiny-pi05    # local directory of a saved PI05Policy (never downloaded)
+  tokenizer_dir: ../models/tiny-pi05/tokenizer
   device: cpu                  # cpu | cuda | cuda:N
   dtype: float32               # float32 | bfloat16
   torch_threads: 0             # 0 leaves torch's default
@@ -118,6 +120,6 @@ remote:                        # remote inference: `nova-uad serve` on a GPU hos
   jpeg_quality: 90             # camera frames travel JPEG-encoded
 
 logging:
-  run_dir: runs                # episode records and Rerun recordings go under here
+  run_dir: null                # episode records and Rerun recordings go under here; null: runs/ in the current directory
   rerun: true                  # write one .rrd per episode
   camera_rate_hz: 10           # camera frames in the recording: each camera's newest frame, at most this often

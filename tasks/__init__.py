@@ -4,7 +4,8 @@ Keys: ``instruction`` (the exact prompt the checkpoint was finetuned with), ``in
 (false until someone checked it against the finetuning data; on the real arm an unverified
 instruction must be confirmed by the operator), ``time_limit_s``, ``home_joints_rad`` (optional;
 else the robot's from calibration), ``reset`` and ``success`` (what the operator reads),
-``checkpoint_dir`` / ``tokenizer_dir`` (optional, the task's own finetuned checkpoint) and
+``checkpoint_dir`` / ``tokenizer_dir`` (optional, the task's own finetuned checkpoint; relative to the
+task file's folder) and
 ``overrides`` (config keys, as with ``--set``; an ``policy.action_rate_hz`` override changes the
 tuned U's cache key, so U is tuned again for it).
 
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import yaml
 
+from app.config import absolute_path
 from app.errors import UserError
 
 TASK_DIR = Path(__file__).resolve().parent
@@ -134,8 +136,16 @@ def load_task(path: Path) -> Task:
         time_limit_s=float(limit), reset=data["reset"].strip(), success=data["success"].strip(),
         description=str(data.get("description", "")).strip(),
         home_joints_rad=tuple(float(v) for v in home) if home is not None else None,
-        checkpoint_dir=data.get("checkpoint_dir"), tokenizer_dir=data.get("tokenizer_dir"), overrides=overrides,
+        checkpoint_dir=_anchored(data.get("checkpoint_dir"), path),
+        tokenizer_dir=_anchored(data.get("tokenizer_dir"), path), overrides=overrides,
     )  # fmt: skip
+
+
+def _anchored(value, task_file: Path):
+    """A relative directory in a task file is relative to that file's folder, as in a config file."""
+    if not isinstance(value, str) or not value:
+        return value
+    return absolute_path(value, task_file.resolve().parent)
 
 
 def load_tasks(directory: Path = TASK_DIR) -> tuple[dict[str, Task], list[str]]:

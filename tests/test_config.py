@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from app.cli import main
 from app.config import CONFIG_DIR, ConfigError, load_config, urdf_joint_limits
@@ -139,3 +140,60 @@ def test_cli_validate_missing_file():
         [sys.executable, "-m", "app.cli", "config", "validate", "/nonexistent/x.yaml"], capture_output=True, text=True
     )
     assert proc.returncode != 0 and proc.stderr.strip() == "error: /nonexistent/x.yaml: file not found"
+
+
+# ---------------------------------------------------------------- paths
+
+
+def test_relative_paths_in_a_file_are_relative_to_that_file_from_any_cwd(tmp_path, monkeypatch):
+    lab = tmp_path / "lab"
+    (lab / "sub").mkdir(parents=True)
+    (lab / "my.eds").write_text((CONFIG_DIR.parent / "drivers/gripper/generic_cia402_gripper.eds").read_text())
+    write(lab, BASE + "policy:\n  checkpoint_dir: ckpt\ngripper:\n  canopen:\n"
+          "    eds_file: my.eds\nlogging:\n  run_dir: ../records\n", "parent.yaml")  # fmt: skip
+    child = write(lab / "sub", "extends: ../parent.yaml\npolicy:\n  tokenizer_dir: ../tok\n"
+                  "cameras:\n  - {name: front, source: clip.mp4}\n  - {name: wrist, source: synthetic}\n")  # fmt: skip
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = load_config(Path("..") / "lab" / "sub" / "c.yaml")
+    assert cfg.policy.checkpoint_dir == str(lab / "ckpt")  # set in parent.yaml: relative to lab/
+    assert cfg.policy.tokenizer_dir == str(lab / "tok")  # set in sub/c.yaml: relative to lab/sub/
+    assert cfg.gripper.canopen.eds_file == str(lab / "my.eds") and cfg.gripper.eds_path() == lab / "my.eds"
+    assert cfg.logging.run_dir == str(tmp_path / "records") and cfg.logging.runs_path() == tmp_path / "records"
+    assert {c.name: c.source for c in cfg.cameras} == {"front": str(lab / "sub" / "clip.mp4"), "wrist": "synthetic"}
+    assert load_config(child).policy == cfg.policy  # the same given absolutely
+
+
+def test_set_paths_are_relative_to_the_cwd_and_runs_default_to_the_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(CONFIG_DIR / "sim.yaml", ["policy.checkpoint_dir=models/mine", "remote.tls_cert=ca.pem"])
+    assert cfg.policy.checkpoint_dir == str(tmp_path / "models" / "mine")
+    assert cfg.remote.tls_cert == str(tmp_path / "ca.pem")
+    assert cfg.logging.run_dir is None and cfg.logging.runs_path() == tmp_path / "runs"
+    # base.yaml's own relative paths are relative to configs/, whatever the cwd
+    shipped = load_config(CONFIG_DIR / "sim.yaml")
+    assert shipped.policy.checkpoint_dir == str(CONFIG_DIR.parent / "models" / "tiny-pi05")
+    assert shipped.gripper.eds_path().is_file()
+
+
+def test_a_dumped_config_holds_absolute_paths_and_reloads_the_same_elsewhere(tmp_path, monkeypatch):
+    from app.config import PATH_KEYS, dump_yaml
+
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(CONFIG_DIR / "sim.yaml", ["policy.checkpoint_dir=ckpt", "logging.run_dir=out"])
+    run = tmp_path / "runs" / "r1"
+    run.mkdir(parents=True)
+    write(run, dump_yaml(cfg), "config.yaml")
+    dumped = yaml.safe_load((run / "config.yaml").read_text())
+    for key in PATH_KEYS:
+        section, *rest = key.split(".")
+        value = dumped[section]
+        for part in rest:
+            value = value[part]
+        assert value is None or Path(value).is_absolute(), (key, value)
+    other = tmp_path / "other"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    again = load_config(run / "config.yaml")
+    assert again == cfg and again.policy.checkpoint_dir == str(tmp_path / "ckpt")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from app.config import REPO_ROOT, PolicyConfig
+from app.config import PolicyConfig, absolute_path
 from app.errors import PolicyLoadError
 from app.policy.architecture import Architecture, custom_architecture
 
@@ -47,8 +47,8 @@ class LoadedPolicy:
 
 
 def resolve(path: str) -> Path:
-    p = Path(path).expanduser()
-    return p if p.is_absolute() else REPO_ROOT / p
+    """A path from a PolicyConfig: a loaded config's are absolute; one built in code is taken from the cwd."""
+    return Path(absolute_path(path))
 
 
 def load_tokenizer(tokenizer_dir: Path):

@@ -18,8 +18,7 @@ SLEEPING_TIMES_S = (0.130, 0.020)
 
 
 def _runs_dir(cfg: Config, override: str | None) -> Path:
-    base = Path(override or cfg.logging.run_dir)
-    base = base if base.is_absolute() else REPO_ROOT / base
+    base = Path(override).absolute() if override else cfg.logging.runs_path()
     run = base / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     run.mkdir(parents=True, exist_ok=True)
     return run

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import DEFAULT_CONFIG, REPO_ROOT, Config, dump_yaml, load_config
+from app.config import DEFAULT_CONFIG, Config, dump_yaml, load_config
 from app.control.safety import SafetyViolation
 from app.errors import StopSignal, UserError
 from app.logging.records import RunDir, checkpoint_identity, code_version
@@ -214,8 +214,11 @@ def run_task_command(args) -> int:
     from app.runtime.episode import connect_hardware
     from app.runtime.session import SimWorld, build_engine
 
-    base = Path(args.runs_dir) if args.runs_dir else (REPO_ROOT / cfg.logging.run_dir)
-    base.mkdir(parents=True, exist_ok=True)
+    if run is not None:  # a resumed run stays where it is, whatever the current directory
+        base = run.path.parent
+    else:
+        base = Path(args.runs_dir).absolute() if args.runs_dir else cfg.logging.runs_path()
+        base.mkdir(parents=True, exist_ok=True)
     world = SimWorld(cfg) if mock else contextlib.nullcontext()
     with world:
         run_cfg = world.config() if mock else cfg

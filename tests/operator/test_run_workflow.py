@@ -1,6 +1,7 @@
 """The operator workflow end to end on the mock: a scripted operator, resume after a kill, bad input."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -8,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from app.config import CONFIG_DIR
 from app.logging.records import RunDir
@@ -130,3 +132,27 @@ def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tm
     assert "WARNING: no passed bring-up record" in out and "nova2-lab" in out
     assert out.index("pre-flight: camera wrist delivering") < out.index("is not verified against")
     assert "policy loaded" not in out and not list(tmp_path.iterdir())  # nothing loaded, no run written
+
+
+def test_a_run_from_a_config_with_relative_paths_resumes_from_any_directory(tmp_path, tiny_dir):
+    lab, here, elsewhere = tmp_path / "lab", tmp_path / "here", tmp_path / "elsewhere"
+    for d in (lab, here, elsewhere):
+        d.mkdir()
+    shutil.copytree(tiny_dir, lab / "tiny")
+    (lab / "my.yaml").write_text(f"extends: {CONFIG_DIR / 'sim.yaml'}\n"
+                                 "policy: {checkpoint_dir: tiny, tokenizer_dir: tiny/tokenizer}\n")  # fmt: skip
+    first = subprocess.run([*CLI, "run", "--task", "button", "--mock", "--config", "../lab/my.yaml", "--episodes", "1",
+                            "--time-limit-s", "2", "--non-interactive"], cwd=here, capture_output=True, text=True,
+                           timeout=300)  # fmt: skip
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert f"policy loaded from {lab / 'tiny'}" in first.stdout
+    run_dir = Path(last_line(first.stdout).removeprefix("run directory: "))
+    assert run_dir.parent == here / "runs"  # runs/ of the current directory
+    written = yaml.safe_load((run_dir / "config.yaml").read_text())["policy"]
+    assert (written["checkpoint_dir"], written["tokenizer_dir"]) == (str(lab / "tiny"), str(lab / "tiny" / "tokenizer"))
+    resumed = subprocess.run([*CLI, "run", "--resume", str(run_dir), "--episodes", "2", "--time-limit-s", "2",
+                              "--non-interactive"], cwd=elsewhere, capture_output=True, text=True,
+                             timeout=300)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert [r["index"] for r in RunDir.open(run_dir).episodes()] == [0, 1]
+    assert not list(elsewhere.iterdir())  # nothing written where it was resumed from
