@@ -107,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     tiny.add_argument("directory", help="output directory, e.g. models/tiny-pi05")
     tiny.add_argument("--seed", type=bounded(int, 0, 2**32 - 1), default=0)
     tiny.add_argument("--force", action="store_true", help="overwrite an existing checkpoint in DIR")
+    tiny.add_argument(
+        "--relative-actions",
+        action="store_true",
+        help="save it as LeRobot's use_relative_actions would (gripper excluded); deploy it with "
+        "policy.action_representation: ee_absolute",
+    )
     _add_config_args(tiny)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures (--json for machines)")
@@ -325,7 +331,7 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
     target = Path(args.directory)
     if (target / "model.safetensors").exists() and not args.force:
         raise UserError(f"{target}: already holds a checkpoint; pass --force to overwrite it")
-    make_tiny_policy(target, cfg, seed=args.seed)
+    make_tiny_policy(target, cfg, seed=args.seed, relative_actions=args.relative_actions)
     print(f"wrote a tiny pi0.5 to {target} (tokenizer in {target / TOKENIZER_SUBDIR})")
     return 0
 
@@ -493,8 +499,6 @@ COMMANDS = {
     "serve": cmd_serve,
     "gripper": cmd_gripper,
 }
-
-
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,12 @@ A checkpoint directory holds what ``PI05Policy.save_pretrained`` and the process
 tokenizer comes from its own local directory. The config's feature mapping is checked against
 the checkpoint's own config; any mismatch or missing file is a :class:`PolicyLoadError` naming
 the file and what was expected.
+
+A checkpoint trained with LeRobot's ``use_relative_actions`` has a post-processor that already
+adds ``observation.state[:A]`` to the actions, element by element, except the dimensions whose
+names match ``relative_exclude_joints``: what comes out is absolute. The config must then say so
+(``policy.action_representation: ee_absolute`` or ``joint_absolute``), or the app would add the
+chunk's reference pose a second time; see :func:`check_relative_actions`.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ class LoadedPolicy:
     postprocessor: object
     checkpoint_dir: Path
     architecture: Architecture | None
+    # use_relative_actions: per action dimension, whether the post-processor adds observation.state to it
+    relative_mask: tuple[bool, ...] | None = None
 
 
 def resolve(path: str) -> Path:
@@ -92,6 +100,72 @@ def check_feature_mapping(checkpoint_config, policy_cfg: PolicyConfig, config_pa
             f"{config_path}: checkpoint chunk_size is {checkpoint_config.chunk_size}, "
             f"config policy.chunk_size is {policy_cfg.chunk_size}"
         )
+    check_relative_actions(checkpoint_config, policy_cfg, config_path)
+
+
+ABSOLUTE_FOR = {"ee": "ee_absolute", "joint": "joint_absolute"}
+
+
+def relative_mask(checkpoint_config, action_dim: int) -> tuple[bool, ...] | None:
+    """Which action dimensions LeRobot's post-processor adds the state to (None: use_relative_actions is off).
+
+    Built by LeRobot's own step from the checkpoint's ``relative_exclude_joints`` and
+    ``action_feature_names`` (without names every dimension is relative, the gripper too).
+    """
+    from lerobot.processor.relative_action_processor import RelativeActionsProcessorStep
+
+    if not getattr(checkpoint_config, "use_relative_actions", False):
+        return None
+    step = RelativeActionsProcessorStep(
+        enabled=True,
+        exclude_joints=list(getattr(checkpoint_config, "relative_exclude_joints", None) or []),
+        action_names=getattr(checkpoint_config, "action_feature_names", None),
+    )
+    return tuple(step._build_mask(action_dim))
+
+
+def _state_labels(policy_cfg: PolicyConfig) -> list[str]:
+    names = {"joint_positions": "joint", "joint_velocities": "joint velocity", "tool_position": "translation",
+             "tool_rotation": "rotation", "gripper": "gripper"}  # fmt: skip
+    return [f"{names[c.name]} {k}" for c in policy_cfg.features.state for k in range(c.size)]
+
+
+def _action_labels(policy_cfg: PolicyConfig) -> list[str]:
+    layout = policy_cfg.features.action_layout
+    labels = ["unused"] * policy_cfg.features.action_dim
+    for name in ("translation", "rotation", "joints", "gripper"):
+        for k, i in enumerate(getattr(layout, name)):
+            labels[i] = f"{name.removesuffix('s')} {k}"
+    return labels
+
+
+def check_relative_actions(checkpoint_config, policy_cfg: PolicyConfig, config_path: Path) -> None:
+    """A use_relative_actions checkpoint: its actions come out absolute; the config must treat them so."""
+    mask = relative_mask(checkpoint_config, policy_cfg.features.action_dim)
+    if mask is None:
+        return
+    rep = policy_cfg.action_representation
+    absolute = ABSOLUTE_FOR["ee" if rep.startswith("ee_") else "joint"]
+    if rep != absolute:
+        raise PolicyLoadError(
+            f"{config_path}: the checkpoint was trained with use_relative_actions, so LeRobot's post-processor "
+            f"already adds observation.state and its actions are absolute; policy.action_representation {rep} "
+            f"would add the state a second time: set policy.action_representation: {absolute}"
+        )
+    if policy_cfg.chunk_reference == "commanded":
+        raise PolicyLoadError(
+            f"{config_path}: the checkpoint was trained with use_relative_actions (relative to the observed "
+            "state): policy.chunk_reference: commanded is refused for it; use measured"
+        )
+    state, action = _state_labels(policy_cfg), _action_labels(policy_cfg)
+    for i, relative in enumerate(mask):
+        if relative and (i >= len(state) or state[i] != action[i]):
+            got = state[i] if i < len(state) else "nothing (the state is shorter)"
+            raise PolicyLoadError(
+                f"{config_path}: the checkpoint was trained with use_relative_actions: action[{i}] ({action[i]}) "
+                f"gets observation.state[{i}] added, which is {got} in policy.features.state; the state must "
+                "start with the action's pose layout (or name the dimension in relative_exclude_joints)"
+            )
 
 
 def apply_torch_threads(policy_cfg: PolicyConfig) -> None:
@@ -161,7 +235,26 @@ def load_policy(policy_cfg: PolicyConfig) -> LoadedPolicy:
             "device_processor": {"device": device},
         },
     )
-    return LoadedPolicy(policy, preprocessor, postprocessor, ckpt, arch)
+    mask = relative_mask(config, policy_cfg.features.action_dim)
+    _check_saved_relative_step(preprocessor, mask, policy_cfg.features.action_dim, ckpt)
+    return LoadedPolicy(policy, preprocessor, postprocessor, ckpt, arch, mask)
+
+
+def _check_saved_relative_step(preprocessor, mask, action_dim: int, ckpt: Path) -> None:
+    """The saved pipeline is what runs: its relative step must agree with the checkpoint's config."""
+    from lerobot.processor.relative_action_processor import RelativeActionsProcessorStep
+
+    step = next((s for s in preprocessor.steps if isinstance(s, RelativeActionsProcessorStep)), None)
+    saved = tuple(step._build_mask(action_dim)) if step is not None and step.enabled else None
+    if saved != mask:
+        raise PolicyLoadError(
+            f"{ckpt / PREPROCESSOR_FILE}: its relative-actions step ({_describe(saved)}) disagrees with "
+            f"config.json's use_relative_actions ({_describe(mask)})"
+        )
+
+
+def _describe(mask: tuple[bool, ...] | None) -> str:
+    return "off" if mask is None else f"relative dims {[i for i, m in enumerate(mask) if m]}"
 
 
 def _vocab_size(ckpt: Path, config) -> int:

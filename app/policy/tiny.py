@@ -5,6 +5,10 @@ post-processor) and loads through :func:`app.policy.loading.load_policy`. Its on
 the architecture record (LeRobot cannot name these sizes). The time-conditioning weights are
 randomised, since LeRobot zero-initialises adaRMSNorm's modulation and a fresh model would
 ignore time. The tokenizer is a small byte-level BPE trained here on prompt-like text.
+
+``relative_actions=True`` saves it as LeRobot's ``use_relative_actions`` training would: action
+names from the layout, the gripper in ``relative_exclude_joints`` (kept absolute), and the action
+statistics in relative space (the pose dimensions centred on zero, as :func:`tiny_stats` has them).
 """
 
 from __future__ import annotations
@@ -108,7 +112,7 @@ def tiny_stats(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
     return {"observation.state": stats(state), "action": stats(action)}
 
 
-def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0) -> Path:
+def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0, relative_actions: bool = False) -> Path:
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.pi05 import processor_pi05
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
@@ -133,6 +137,12 @@ def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0) -> Path:
         input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (features.action_dim,))},
     )
+    if relative_actions:
+        from app.logging.recorder import action_names
+
+        config.use_relative_actions = True
+        config.relative_exclude_joints = ["gripper"]
+        config.action_feature_names = action_names(features.action_layout, features.action_dim)
     torch.manual_seed(seed)
     with custom_architecture(TINY):
         policy = PI05Policy(config)
