@@ -43,3 +43,13 @@ def test_task_names_are_validated(tmp_path, name):
 def test_a_task_file_with_a_bad_name_is_refused(tmp_path):
     with pytest.raises(UserError, match=r"task name 'Push Button': only a-z, 0-9, _ and -"):
         load_task(task_file(tmp_path, "Push Button"))
+
+
+def test_a_task_checkpoint_path_is_relative_to_the_task_file(tmp_path, monkeypatch):
+    path = tmp_path / "lab" / "t.yaml"
+    path.parent.mkdir()
+    path.write_text(BODY + "checkpoint_dir: ckpt\ntokenizer_dir: /opt/tok\n")
+    monkeypatch.chdir(tmp_path)
+    task = load_task(path.relative_to(tmp_path))
+    expected = [f"policy.checkpoint_dir={tmp_path / 'lab' / 'ckpt'}", "policy.tokenizer_dir=/opt/tok"]
+    assert task.config_overrides() == expected
