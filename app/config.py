@@ -15,6 +15,7 @@ Validation never touches the network.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import os
 import re
@@ -539,12 +540,16 @@ def require_calibration(cfg: Config) -> None:
 
 
 def calibration_refusal(cfg: Config) -> str | None:
-    """Why this config may not run a policy yet (``safety.require_calibration``), or None."""
+    """Why this config may not run a policy yet (``safety.require_calibration``), or None. A config without
+    the requirement drives only a simulator: its limits and box are a simulator's."""
     if not cfg.safety.require_calibration:
+        if not is_loopback(cfg.robot.address):
+            return (f"robot.address {cfg.robot.address} is not the simulator's loopback, but this config has no "
+                    "safety.require_calibration: drive a real arm with a real config (as configs/real.yaml)")
         return None
     missing = []
-    offset_calibrated = any(k.startswith("robot.tool_offset") for k in cfg.calibrated)
-    if not offset_calibrated or not any(cfg.robot.tool_offset.translation_m):
+    offset_keys = ("robot.tool_offset.translation_m", "robot.tool_offset.rotation_axis_angle_rad")
+    if not all(k in cfg.calibrated for k in offset_keys) or not any(cfg.robot.tool_offset.translation_m):
         missing.append("robot.tool_offset (`nova-uad calibrate tcp`)")
     if "safety.workspace_box_m" not in cfg.calibrated:
         missing.append("safety.workspace_box_m (`nova-uad calibrate workspace`)")
@@ -564,6 +569,16 @@ def _bound_cameras(cfg: Config) -> tuple[CameraConfig, ...]:
 
 
 INTERNAL_FIELDS = ("sources", "calibrated")
+
+
+def is_loopback(host: str) -> bool:
+    """A loopback address literal or localhost (no name is looked up)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def _calibration_overlay(path: Path) -> dict:

@@ -236,3 +236,18 @@ def test_a_dumped_config_holds_absolute_paths_and_reloads_the_same_elsewhere(tmp
     monkeypatch.chdir(other)
     again = load_config(run / "config.yaml")
     assert again == cfg and again.policy.checkpoint_dir == str(tmp_path / "ckpt")
+
+
+def test_the_calibration_gate_needs_the_whole_tool_offset_and_a_real_config_for_a_real_address(tmp_path):
+    from app.config import calibration_refusal
+
+    real = CONFIG_DIR / "real.yaml"
+    (tmp_path / "nova2-lab.yaml").write_text(
+        "robot:\n  tool_offset: {translation_m: [0, 0, 0.15], rotation_axis_angle_rad: [0, 0, 0]}\n"
+        "safety:\n  workspace_box_m: [[0.2, -0.3, 0.02], [0.6, 0.3, 0.5]]\n"
+    )
+    longer = load_config(real, ["robot.tool_offset.translation_m=[0, 0, 0.30]"], calibration_dir=tmp_path)
+    assert "robot.tool_offset" in calibration_refusal(longer)  # a --set of half the offset is not calibrated
+    sim_at_a_real_arm = load_config(CONFIG_DIR / "sim.yaml", ["robot.address=192.0.2.10"])  # never dialled
+    assert "not the simulator's loopback" in calibration_refusal(sim_at_a_real_arm)
+    assert calibration_refusal(load_config(CONFIG_DIR / "sim.yaml", ["robot.address=localhost"])) is None

@@ -41,17 +41,24 @@ def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0
 
 
 def checked_step(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray | None) -> np.ndarray:
-    """The streamer's next command, checked, and with it the stop that could follow it: if braking after this
-    command would take the tool out of the box or a link down to the table, the command is taken back and the
-    streamer brakes from where it was (whose stop was checked a period ago), and SafetyViolation says why."""
+    """The streamer's next command, checked, and with it the stop that could follow it. A command that fails
+    a check, or whose stop would take the tool out of the box or a link down to the table, is taken back:
+    the streamer brakes from where it was (the state of the command last sent, whose stop was checked when
+    it was computed) and SafetyViolation says why. While braking, the tool-speed check is left out: a
+    jerk-limited stop may still gain a little tool speed before it slows, and cutting it short for that
+    would end in Stop() at full speed."""
+    braking = streamer.holding
     saved = streamer.save_state()
-    q = streamer.step()
-    safety.check(q, previous)
-    if not streamer.holding:  # a stop under way was checked when it began
-        reason = safety.stopping_violation(q, streamer.braking())
-        if reason:
-            streamer.restore_state(saved)
-            raise SafetyViolation(f"{reason}: stopping now, early enough to stay inside")
+    try:
+        q = streamer.step()
+        safety.check(q, previous, braking=braking)
+        if not braking:  # also when this step reached the segment's end and began to hold: a new stop
+            reason = safety.stopping_violation(q, streamer.braking())
+            if reason:
+                raise SafetyViolation(f"{reason}: stopping now, early enough to stay inside")
+    except SafetyViolation:
+        streamer.restore_state(saved)
+        raise
     return q
 
 
@@ -103,6 +110,10 @@ class MotionController:
 
     def hold(self) -> None:
         self.streamer.hold()
+
+    def await_action(self) -> None:
+        """The next action is due and not there: see :meth:`ServoStreamer.hold_unless_stopping`."""
+        self.streamer.hold_unless_stopping()
 
     @property
     def last_command(self) -> np.ndarray | None:
@@ -171,7 +182,7 @@ def move_to_joints(
             return q
         if clock() - start > timeout_s:
             _brake(streamer, safety, previous, send, period, clock, sleep, stop_now)
-            raise SafetyViolation(f"move_to_joints: goal not reached within {timeout_s} s; stopped")
+            raise MoveInterrupted(f"move_to_joints: goal not reached within {timeout_s} s; stopped")
         reason = should_stop() if should_stop is not None else None
         if reason:
             _brake(streamer, safety, previous, send, period, clock, sleep, stop_now)
@@ -184,14 +195,17 @@ def move_to_joints(
 
 def _brake(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray, send, period: float, clock, sleep,
            stop_now=None, max_cycles: int = 2000) -> None:  # fmt: skip
-    """Decelerate to rest within the limits, still sending checked commands one servo period apart."""
+    """Decelerate to rest within the limits, still sending checked commands one servo period apart (a command
+    that fails its check raises MoveInterrupted: the caller's Stop() follows)."""
     streamer.hold()
     next_tick = clock()
     for _ in range(max_cycles):
         if streamer.at_rest or (stop_now is not None and stop_now()):
             return
-        q = streamer.step()
-        safety.check(q, previous)
+        try:
+            q = checked_step(streamer, safety, previous)
+        except SafetyViolation as exc:
+            raise MoveInterrupted(f"braking ended early: {exc}") from None
         send(q)
         previous = q
         next_tick += period

@@ -73,7 +73,9 @@ class SafetyChecker:
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (command, tool position): one fk per cycle
         self._points: tuple | None = None  # (command, tool, links) of the last command checked
 
-    def check(self, q_cmd: np.ndarray, q_prev: np.ndarray | None) -> None:
+    def check(self, q_cmd: np.ndarray, q_prev: np.ndarray | None, braking: bool = False) -> None:
+        """Raise SafetyViolation unless ``q_cmd`` may be sent after ``q_prev``; ``braking``: the command is part
+        of a stop, for which the tool-speed limit is not enforced (every other check is)."""
         lim = self.limits
         q = np.asarray(q_cmd, dtype=float)
         if q.shape != (6,) or not np.all(np.isfinite(q)):
@@ -104,7 +106,7 @@ class SafetyChecker:
         if prev_position is None:
             prev_position = self.kinematics.fk(q_prev).translation
         speed = np.linalg.norm(position - prev_position) / self.period_s
-        if speed > lim.max_tool_speed_m_s * STEP_TOLERANCE:
+        if speed > lim.max_tool_speed_m_s * STEP_TOLERANCE and not braking:
             raise SafetyViolation(f"tool speed {speed:.3f} m/s exceeds {lim.max_tool_speed_m_s} m/s")
 
     def _place_violation(self, position: np.ndarray, links: np.ndarray) -> str | None:

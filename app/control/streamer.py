@@ -95,6 +95,13 @@ class ServoStreamer:
         """No next action: decelerate within the limits and hold where the arm comes to rest."""
         self._hold()
 
+    def hold_unless_stopping(self) -> None:
+        """No next action yet: a segment planned to end at rest on its target runs on to it (stopping short
+        of the last target would only leave the arm off it); one passing through its target at speed, towards
+        an action that has not come, brakes now."""
+        if not self._holding and np.any(np.asarray(self._inp.target_velocity) != 0.0):
+            self._hold()
+
     def set_target(self, target: np.ndarray, following: np.ndarray | None = None,
                    expect_following: bool = False) -> bool:  # fmt: skip
         """The action due now (and the one after it, if already released). False if refused (held).

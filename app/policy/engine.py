@@ -67,6 +67,8 @@ class EngineSettings:
 class ChunkHandle:
     """One chunk in flight. Thread-safe; ``wait_*`` raise :class:`InferenceError` on failure."""
 
+    streamed = False  # the actions not yet released are being computed (the tail)
+
     def __init__(self, chunk_id: int, num_urgent: int):
         self.chunk_id = chunk_id
         self.num_urgent = num_urgent

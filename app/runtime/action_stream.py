@@ -7,10 +7,11 @@ ending in a controlled stop and ``Stop()`` on any fault. Actions are grouped int
 ``policy.executed_actions``, each released one action at a time as it arrives, so that the servo loop
 keeps the pace while the next action is on its way and brakes to rest when none comes.
 
-The stream keeps ``LEAD_ACTIONS`` actions in hand before it starts (and after it ran dry): an
-action that arrived just after the servo loop's action clock needed it would otherwise make the
-arm slow down for every action the caller sends on its own clock. That is the stream's latency:
-``LEAD_ACTIONS`` action periods.
+The stream keeps ``LEAD_ACTIONS`` actions in hand before it starts (and after it ran dry), for at
+most ``LEAD_ACTIONS`` action periods: an action that arrived just after the servo loop's action
+clock needed it would otherwise make the arm slow down for every action the caller sends on its
+own clock. That is the stream's latency. With the next action in hand each one is passed through
+towards it; the last one sent (nothing after it) is a target the arm stops at.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ class StreamedChunk:
     """A chunk whose actions arrive one by one: the ChunkHandle interface a servo session publishes from."""
 
     model_actions = None  # no model-space actions (RTC's left-over): nothing here is a policy's output
+    streamed = True  # nothing is computed for the actions not yet sent: each one is planned to stop at its
+    # target unless the next is already there (the stream's lead keeps it there while actions keep coming)
 
     def __init__(self, chunk_id: int, size: int):
         self.chunk_id, self.size = chunk_id, size
@@ -108,6 +111,9 @@ class ActionStream:
             self._check_running()
             if not self._held and self.pushed == self.executed():
                 self._held_since = time.monotonic()  # ran dry (or first action): gather a lead again
+                timer = threading.Timer(LEAD_ACTIONS * self.period_s, self._release_held)
+                timer.daemon = True
+                timer.start()  # what is held is sent after the lead time even if nothing more comes
             self._held.append(action)
             if len(self._held) > LEAD_ACTIONS or time.monotonic() - self._held_since > LEAD_ACTIONS * self.period_s:
                 self._release()
@@ -117,6 +123,11 @@ class ActionStream:
         with self._lock:
             self._check_running()
             self._release()
+
+    def _release_held(self) -> None:
+        with self._lock:
+            if self._held and not self.session.finished.is_set():
+                self._release()
 
     def drained(self) -> bool:
         """Every action pushed has started."""

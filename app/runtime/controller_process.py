@@ -112,8 +112,8 @@ class SharedChunk:
 
     model_actions = None  # RTC's left-over is taken in the main process, which holds the real handle
 
-    def __init__(self, slot, chunk_id: int, num_urgent: int):
-        self._slot, self.chunk_id, self.num_urgent = slot, chunk_id, num_urgent
+    def __init__(self, slot, chunk_id: int, num_urgent: int, streamed: bool = False):
+        self._slot, self.chunk_id, self.num_urgent, self.streamed = slot, chunk_id, num_urgent, streamed
         self.times = _SharedChunkTimes()
         self._seen_seq = -1
         self._cached: tuple[np.ndarray | None, str | None] = (None, None)
@@ -380,7 +380,8 @@ class Controller:
                 slot = ex["chunks"][int(ex["offer_slot"])]
                 record = x.read_locked(slot)
                 if record is not None:
-                    chunk = SharedChunk(slot, int(record["chunk_id"]), int(record["num_urgent"]))
+                    chunk = SharedChunk(slot, int(record["chunk_id"]), int(record["num_urgent"]),
+                                        bool(record["streamed"]))  # fmt: skip
                     loop.offer_chunk(chunk, record["q_reference"].copy(), int(record["request_ns"]),
                                      int(record["skip"]))  # fmt: skip
             request = self.stop_requested()
@@ -737,7 +738,7 @@ class ServoSession:
             x.write_locked(self.ex["chunks"][slot_index], {
                 "chunk_id": handle.chunk_id, "num_urgent": handle.num_urgent, "skip": skip, "request_ns": request_ns,
                 "q_reference": np.asarray(q_reference, dtype=float), "released": 0, "error": b"",
-                "urgent_release_ns": 0, "tail_release_ns": 0,
+                "urgent_release_ns": 0, "tail_release_ns": 0, "streamed": int(handle.streamed),
             })  # fmt: skip
         handle.add_listener(lambda h: self._publish(slot_index, h))
         self.ex["offer_slot"] = slot_index

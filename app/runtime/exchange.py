@@ -33,6 +33,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("seq", "<u8"), ("chunk_id", "<i8"), ("released", "<i4"), ("num_urgent", "<i4"), ("skip", "<i4"),
         ("request_ns", "<i8"), ("urgent_release_ns", "<i8"), ("tail_release_ns", "<i8"),
         ("q_reference", "<f8", (6,)), ("actions", "<f8", (horizon, action_dim)), ("error", TEXT),
+        ("streamed", "u1"),  # actions sent one by one (a LeRobot robot, a replay): no tail is being computed
     ])  # fmt: skip
     state = np.dtype([
         ("seq", "<u8"), ("q", "<f8", (6,)), ("qd", "<f8", (6,)), ("q_target", "<f8", (6,)),

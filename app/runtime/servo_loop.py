@@ -202,7 +202,8 @@ class ServoLoop:
         i = chunk.index
         self._following_key, following, following_q = self._following_for(chunk, i, actions)
         # The next action of this chunk is the tail still being denoised: keep the pace until it lands.
-        in_flight = self._following_key is None and i + 1 < chunk.end and not chunk.handle.done
+        in_flight = (self._following_key is None and i + 1 < chunk.end and not chunk.handle.done
+                     and not chunk.handle.streamed)  # fmt: skip
         self.motion.push_action(actions[i], following, following_q, expect_following=in_flight)
         if self.gripper is not None and self.layout.gripper:
             self.gripper.set_target(float(actions[i][self.layout.gripper[0]]))
@@ -313,7 +314,7 @@ class ServoLoop:
                         self._announce_need(next_action_ns)
                     else:
                         waited = True
-                        self.motion.hold()
+                        self.motion.await_action()
                 else:
                     self._hand_over()
                 self._pending = self.motion.tick()
@@ -382,7 +383,8 @@ class ServoLoop:
             try:
                 q, self._pending = (self._pending if self._pending is not None else self.motion.tick()), None
                 self._send(q)
-            except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError):
+            except (ConnectionLostError, ReplyTimeoutError, DobotError, QueueLagError, SafetyViolation, OSError) as exc:
+                self.stop_reason = f"{self.stop_reason}; braking ended early: {type(exc).__name__}: {exc}"
                 return
             now_ns = time.monotonic_ns()
             self.tick_ns.append(now_ns)

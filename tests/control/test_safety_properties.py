@@ -63,3 +63,30 @@ def test_speed_scale_scales_every_limit_of_the_checker_and_the_streamer():
         SafetyChecker(quarter.limits, full.kinematics, 0.008).check(q, full.home)
     motion = MotionController(quarter.cfg, Nova2Kinematics(quarter.cfg.robot.tool_offset))
     assert np.allclose(motion.streamer.max_velocity, quarter.limits.max_velocity_rad_s)
+
+
+def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
+    """A far absolute target at a quarter speed trips the tool-speed check: the command is taken back and the
+    stop that follows runs to rest within every joint limit (it used to be refused at once: Stop() at speed)."""
+    import pinocchio as pin
+
+    from app.control.safety_properties import BRAKE_TICKS, assert_within_limits
+
+    s = setup(0.25)
+    cfg = dataclasses.replace(s.cfg, policy=dataclasses.replace(s.cfg.policy, action_representation="ee_absolute"))
+    motion = MotionController(cfg, s.kinematics)
+    motion.reset(s.home)
+    motion.start_chunk(s.home)
+    pose = s.kinematics.fk(s.home)
+    motion.push_action(np.concatenate([pose.translation + [0, 0.3, 0], pin.log3(pose.rotation), [0.5]]))
+    sent = [s.home]
+    with pytest.raises(SafetyViolation, match="tool speed"):
+        for _ in range(500):
+            sent.append(motion.tick())
+    motion.hold()
+    for _ in range(BRAKE_TICKS):
+        if motion.streamer.at_rest:
+            break
+        sent.append(motion.tick())
+    assert motion.streamer.at_rest and len(sent) > 5
+    assert_within_limits(np.array(sent), s.limits, cfg.robot.servo_period_s)

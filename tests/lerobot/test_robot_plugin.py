@@ -162,3 +162,16 @@ def test_disconnect_brakes_and_sends_stop(robot, controller):
     assert controller.snapshot()["speed_rad_s"] < 1e-3
     rot = pin.exp3(np.array([obs["rx_rad"], obs["ry_rad"], obs["rz_rad"]]))
     assert np.allclose(rot @ rot.T, np.eye(3))
+
+
+def test_the_arm_stops_at_the_last_action_sent_not_past_it(robot, controller):
+    obs = robot.get_observation()
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    for i in range(1, 8):  # 0.1 m/s along x, then nothing more
+        robot.send_action(pose_action(obs, dx=0.005 * i))
+        time.sleep(period)
+    time.sleep(1.5)
+    assert robot.stream.drained() and robot.stop_reason is None
+    rest = tool_of(controller.snapshot()["q"])
+    assert rest == pytest.approx([obs["x_m"] + 0.035, obs["y_m"], obs["z_m"]], abs=1e-3)
+    assert controller.snapshot()["speed_rad_s"] < 1e-3
