@@ -31,7 +31,7 @@ import struct
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -75,6 +75,34 @@ class MockSettings:
     # timely replies are what the app is measured against; 0: normal scheduling, as in tests.
     realtime_priority: int = 0
     joint_limits_rad: list = field(default_factory=lambda: m.JOINT_LIMITS_RAD.tolist())
+    # A scripted hand that moves the arm each time it enters drag mode (None: nobody touches the arm).
+    hand: HandScript | None = None
+
+
+@dataclass
+class HandScript:
+    """A demonstrator's hand, played each time the arm enters drag mode (StartDrag or the drag button).
+
+    After ``delay_s`` the tool moves by ``translation_m`` along the base axes and turns by
+    ``rotation_rad`` about its own z axis, over ``duration_s`` on a minimum-jerk profile (the tool
+    is ``tool_offset_m`` from the flange, in the flange frame); the joints follow a path the mock
+    computes from its own DH model. The jaw button is held for ``press_hold_s`` at each time in
+    ``jaw_presses_s`` (seconds since drag mode began).
+    """
+
+    translation_m: tuple = (0.10, 0.0, 0.0)
+    rotation_rad: float = 0.2
+    duration_s: float = 2.0
+    delay_s: float = 0.3
+    jaw_presses_s: tuple = ()
+    press_hold_s: float = 0.15
+    tool_offset_m: tuple = (0.0, 0.0, 0.0)
+
+
+# The demonstrator of `nova-uad mock --scripted-hand` and `nova-uad record --mock`: the tool +0.10 m along base x
+# and +0.2 rad about its z axis, the jaw button pressed twice (the gripper closes, then opens again).
+DEMONSTRATOR = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=2.0, delay_s=0.3,
+                          jaw_presses_s=(0.5, 1.8))  # fmt: skip
 
 
 @dataclass
@@ -132,6 +160,11 @@ class MockController:
         self._queue_lag = False
         self._not_running = False
         self._down_until = 0.0
+        # the scripted hand (drag mode)
+        self._hand_started: float | None = None  # monotonic time drag mode began
+        self._hand_path: tuple[np.ndarray, np.ndarray] | None = None  # (s, joints) planned from the start joints
+        self._hand_moves_at = 0.0
+        self._hand_generation = 0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> MockController:
@@ -317,8 +350,10 @@ class MockController:
             if pressed and self.mode in (m.ENABLE, m.RUNNING, m.PAUSE) and not self.estop:
                 self._halt()
                 self.mode = m.BACKDRIVE
+                self._begin_drag()
             elif not pressed and self.mode == m.BACKDRIVE:
                 self.mode = m.ENABLE
+                self._end_drag()
 
     def reboot(self, down_s: float = 0.5) -> None:
         """A controller reboot: every connection dropped, nothing accepted for ``down_s``, then back
@@ -345,6 +380,59 @@ class MockController:
             self.q = np.asarray(q_rad, dtype=float).copy()
             self.reference = self.q.copy()
             self.qd = np.zeros(6)
+
+    def script_hand(self, script: HandScript | dict | None = None) -> None:
+        """Let a scripted hand move the arm whenever it enters drag mode (None: no hand)."""
+        if isinstance(script, dict):
+            known = {f.name for f in fields(HandScript)}
+            unknown = set(script) - known
+            if unknown:
+                raise ValueError(f"unknown hand script keys {sorted(unknown)}; known: {sorted(known)}")
+            script = HandScript(**script)
+        with self._lock:
+            self.settings.hand = script
+            if self.mode == m.BACKDRIVE:
+                self._begin_drag()
+
+    def _begin_drag(self) -> None:
+        """Drag mode begins: no servo holds the joints; the scripted hand, if any, plans its path from here."""
+        self._hand_generation += 1
+        self._hand_started, self._hand_path = time.monotonic(), None
+        if self.settings.hand is not None:
+            threading.Thread(target=self._plan_hand, args=(self.q.copy(), self.settings.hand, self._hand_generation),
+                             daemon=True, name="mock-hand-plan").start()  # fmt: skip
+
+    def _end_drag(self) -> None:
+        self._hand_started, self._hand_path = None, None
+        self.buttons["jaw"] = 0
+        self.reference = self.q.copy()  # the servo holds the arm where the hand left it
+        self.qd = np.zeros(6)
+
+    def _plan_hand(self, q0: np.ndarray, script: HandScript, generation: int) -> None:
+        path = m.hand_path(q0, np.asarray(script.translation_m, dtype=float), script.rotation_rad,
+                           np.asarray(script.tool_offset_m, dtype=float), self.limits)  # fmt: skip
+        with self._lock:
+            if generation == self._hand_generation:
+                self._hand_path = path
+                # the hand starts after its delay, and never before its path is ready (planning takes a moment)
+                self._hand_moves_at = max(self._hand_started + script.delay_s, time.monotonic())
+
+    def _hand_step(self, h: float) -> None:
+        """In drag mode: the joints where the scripted hand has them now, the jaw button as the script holds it."""
+        script = self.settings.hand
+        if script is None or self._hand_started is None:
+            self.qd = np.zeros(6)
+            return
+        elapsed = time.monotonic() - self._hand_started
+        self.buttons["jaw"] = int(any(t <= elapsed < t + script.press_hold_s for t in script.jaw_presses_s))
+        if self._hand_path is None:
+            self.qd = np.zeros(6)
+            return
+        s_grid, q_grid = self._hand_path
+        s = m.minimum_jerk((time.monotonic() - self._hand_moves_at) / script.duration_s)
+        q = np.array([np.interp(s, s_grid, q_grid[:, j]) for j in range(6)])
+        self.qd = (q - self.q) / h if h > 0 else np.zeros(6)
+        self.q = q
 
     # ---------------------------------------------------------------- dashboard
     def _accept_dashboard(self, name: str) -> None:
@@ -530,11 +618,13 @@ class MockController:
         if self.mode != m.ENABLE:
             return m.FAILED, ""
         self.mode = m.BACKDRIVE
+        self._begin_drag()
         return m.OK, ""
 
     def _cmd_stopdrag(self, args, kwargs):
         if self.mode == m.BACKDRIVE:
             self.mode = m.ENABLE
+            self._end_drag()
         return m.OK, ""
 
     def _cmd_servoj(self, args, kwargs):
@@ -661,9 +751,13 @@ class MockController:
                     self._advance_queue(h)
                 if self.mode in (m.ENABLE, m.RUNNING, m.PAUSE, m.ERROR, m.COLLISION):
                     self._follow(h)
+                elif self.mode == m.BACKDRIVE:  # hand-guided: the hand moves the joints (below, once per step)
+                    self.braking = False
                 else:  # disabled, powered off or hand-guided: no servo holds the joints
                     self.qd = np.zeros(6)
                     self.braking = False
+            if self.mode == m.BACKDRIVE:
+                self._hand_step(dt)
             self._motion_log.append((time.monotonic_ns(), self.q.tolist(), self.qd.tolist()))
             if self.mode == m.RUNNING and not self.queue:
                 now = time.monotonic()

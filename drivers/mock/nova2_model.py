@@ -70,6 +70,56 @@ def tool_vector(q_rad) -> list[float]:
     return [*(pose[:3, 3] * 1000.0), *np.degrees([roll, pitch, yaw])]
 
 
+def minimum_jerk(x: float) -> float:
+    """The minimum-jerk profile 10x^3 - 15x^4 + 6x^5 on [0, 1] (0 before, 1 after): rest to rest."""
+    x = min(max(x, 0.0), 1.0)
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
+def _rotation_log(r: np.ndarray) -> np.ndarray:
+    """The axis-angle vector of a rotation matrix (angles below pi)."""
+    angle = math.acos(min(1.0, max(-1.0, (np.trace(r) - 1.0) / 2.0)))
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / 2.0 if angle < 1e-9 else w * angle / (2.0 * math.sin(angle))
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def hand_path(q0, translation_m, rotation_rad: float, tool_offset_m, limits, waypoints: int = 101):
+    """(s, joints) for a hand that moves the tool by ``translation_m`` along the base axes while turning it by
+    ``rotation_rad`` about its own z axis, linearly in s from 0 to 1: damped least squares on the DH model
+    (numerical Jacobian), each waypoint seeded with the previous one. The tool is ``tool_offset_m`` from the
+    flange (flange frame)."""
+    q0 = np.asarray(q0, dtype=float)
+    start = forward_kinematics(q0)
+    r0, offset = start[:3, :3], np.asarray(tool_offset_m, dtype=float)
+    p0 = start[:3, 3] + r0 @ offset
+    s_grid = np.linspace(0.0, 1.0, waypoints)
+    path, q = [q0.copy()], q0.copy()
+    for s in s_grid[1:]:
+        r_goal = r0 @ _rot_z(s * rotation_rad)
+        p_goal = p0 + s * np.asarray(translation_m, dtype=float) - r_goal @ offset  # the flange
+        for _ in range(50):
+            pose = forward_kinematics(q)
+            err = np.concatenate([p_goal - pose[:3, 3], r_goal @ _rotation_log(r_goal.T @ pose[:3, :3]) * -1.0])
+            if np.linalg.norm(err) < 1e-10:
+                break
+            jac = np.zeros((6, 6))
+            for j in range(6):
+                dq = np.zeros(6)
+                dq[j] = 1e-7
+                moved = forward_kinematics(q + dq)
+                jac[:3, j] = (moved[:3, 3] - pose[:3, 3]) / 1e-7
+                jac[3:, j] = pose[:3, :3] @ _rotation_log(pose[:3, :3].T @ moved[:3, :3]) / 1e-7
+            q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-9 * np.eye(6), err)
+            q = np.clip(q, limits[:, 0], limits[:, 1])
+        path.append(q.copy())
+    return s_grid, np.array(path)
+
+
 class MalformedCommand(ValueError):
     """Text that is not ``Name(args)``."""
 

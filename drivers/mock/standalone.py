@@ -18,15 +18,21 @@ def add_arguments(p) -> None:
     p.add_argument("--queue-full", action="store_true", help="answer every motion command -1 (fault)")
     p.add_argument("--start-in-error", action="store_true", help="start in ERROR with alarm 22 (fault)")
     p.add_argument("--powered-off", action="store_true", help="start powered off (PowerOn() needed)")
+    p.add_argument(
+        "--scripted-hand",
+        action="store_true",
+        help="a hand moves the arm in drag mode: the tool +0.10 m along base x and +0.2 rad about its z over 2 s, "
+        "0.3 s after drag mode begins, the jaw button pressed at 0.5 s and 1.8 s (a demonstrator for drag teaching)",
+    )
 
 
 def run(args) -> int:
-    from drivers.mock.controller import MockController, MockSettings
+    from drivers.mock.controller import DEMONSTRATOR, MockController, MockSettings
 
     settings = MockSettings(
         host=args.host, dashboard_port=args.dashboard_port, feedback_port=args.feedback_port,
         motion_port=args.motion_port, firmware=args.firmware, tcp_mode=not args.not_tcp,
-        powered_on=not args.powered_off,
+        powered_on=not args.powered_off, hand=DEMONSTRATOR if args.scripted_hand else None,
     )  # fmt: skip
     mock = MockController(settings)
     try:
@@ -43,6 +49,8 @@ def run(args) -> int:
     if args.firmware == "v3":
         ports += f" motion {args.host}:{mock.motion_port}"
     print(f"mock Nova 2 ({args.firmware}) serving {ports}", flush=True)
+    if args.scripted_hand:
+        print("scripted hand: moves the arm whenever it enters drag mode (StartDrag() or the drag button)", flush=True)
     print("(the virtual-CAN gripper and synthetic cameras run inside the app's own process)", flush=True)
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
