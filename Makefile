@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test lint lock clean proto
 
-PLUGINS := plugins/lerobot_robot_dobot_nova2
+PLUGINS := plugins/lerobot_robot_dobot_nova2 plugins/lerobot_teleoperator_nova2_drag
 
 $(STAMP): pyproject.toml requirements.lock $(addsuffix /pyproject.toml,$(PLUGINS))
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found: install Python 3.12 (pyenv: 'pyenv install 3.12'; the .python-version here then selects it) or run 'make PYTHON=/path/to/python3.12'"; exit 1; }

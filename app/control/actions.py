@@ -86,3 +86,19 @@ class ActionConverter:
         if commit:
             self._seed = q
         return JointTarget(q=q, gripper=gripper)
+
+
+def absolute_action(layout: ActionLayout, action_dim: int, kinematics: Nova2Kinematics, q, gripper: float):
+    """The absolute action (``ee_absolute`` or ``joint_absolute``) that names the arm at joints ``q`` with the
+    gripper command ``gripper``: the tool pose by FK (base frame, m, axis-angle rad) or the joints (rad), in the
+    layout's dimensions. What a demonstration stores and a replay sends back, the inverse of ``convert``."""
+    action = np.zeros(action_dim)
+    q = np.asarray(q, dtype=float)
+    if layout.joints:
+        action[list(layout.joints)] = q[: len(layout.joints)]
+    else:
+        pose = kinematics.fk(q)
+        action[list(layout.translation)] = pose.translation
+        action[list(layout.rotation)] = pin.log3(pose.rotation)
+    action[list(layout.gripper)] = gripper
+    return action

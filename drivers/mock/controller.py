@@ -403,6 +403,7 @@ class MockController:
                              daemon=True, name="mock-hand-plan").start()  # fmt: skip
 
     def _end_drag(self) -> None:
+        self._hand_generation += 1  # a path still being planned is dropped
         self._hand_started, self._hand_path = None, None
         self.buttons["jaw"] = 0
         self.reference = self.q.copy()  # the servo holds the arm where the hand left it

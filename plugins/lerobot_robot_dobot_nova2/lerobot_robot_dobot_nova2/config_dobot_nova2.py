@@ -27,5 +27,9 @@ class DobotNova2Config(RobotConfig):
     # LeRobot cameras by observation image key (e.g. {front: {type: opencv, index_or_path: 0, width: 640,
     # height: 480, fps: 30}}); empty: the nova-uad config's cameras, as deployment sees them.
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    # Drag teaching (`--teleop.type=nova2_drag`): connect() puts the arm in drag mode (StartDrag(), after enabling
+    # with the configured payload) and disconnect() takes it out; while dragging send_action commands only the
+    # gripper. start_drag() / stop_drag() switch at run time (nova-uad record does, around each reset move).
+    drag: bool = False
     # How long send_action waits for room when the caller runs ahead of the arm's action rate.
     send_timeout_s: float = 5.0

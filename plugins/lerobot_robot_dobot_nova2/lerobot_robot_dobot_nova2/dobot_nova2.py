@@ -13,12 +13,20 @@ observation.state's elements (``x_m, y_m, z_m, rx_rad, ry_rad, rz_rad, gripper``
 mapping), one image per policy image key, and the action layout's dimensions, which here are
 absolute: the tool pose to reach (base frame, m, axis-angle rad) or the joints (rad), and the
 gripper's fraction open.
+
+Drag teaching (``drag=True``, or ``start_drag()`` / ``stop_drag()``): the servo session is ended with its
+controlled stop first (a running session faults in drag mode), then StartDrag() goes out on the
+controller process's dashboard connection (the arm was enabled with the configured payload at connect,
+so it neither sags nor drifts in the hand); while dragging, ``send_action`` sends nothing to the arm and
+only sets the gripper's target. StopDrag() is followed by a new servo session, so every arm motion
+still goes through the session and its checks.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import time
 
 import numpy as np
 from lerobot.cameras.utils import make_cameras_from_configs
@@ -30,9 +38,11 @@ from app.logging.recorder import action_names
 from app.runtime.action_stream import ActionStream
 from app.runtime.episode import Hardware, connect_hardware, state_names, state_vector
 from app.runtime.servo_loop import BRAKE_TIMEOUT_S
+from drivers.dobot.protocol import MODE_BACKDRIVE
 from lerobot_robot_dobot_nova2.config_dobot_nova2 import DobotNova2Config
 
 DISCONNECT_WAIT_S = BRAKE_TIMEOUT_S + 5.0  # braking, then Stop() (which may reconnect once)
+MODE_CHANGE_TIMEOUT_S = 2.0  # the feedback shows drag mode entered or left within a few packets
 
 
 def deployment_config(config: DobotNova2Config) -> Config:
@@ -75,6 +85,7 @@ class DobotNova2(Robot):
         self._world = None
         self._cameras: dict = {}
         self._cfg = self.deployment  # with the mock's ports once it runs
+        self.dragging = False
 
     @property
     def observation_features(self) -> dict:
@@ -115,6 +126,8 @@ class DobotNova2(Robot):
             for cam in self._cameras.values():
                 cam.connect()
             self.configure()
+            if self.config.drag:
+                self.start_drag()
         except BaseException:
             self._close()
             raise
@@ -125,6 +138,43 @@ class DobotNova2(Robot):
         self.session = self.hw.arm.start_servo(gripper=self.hw.gripper)
         self.stream = ActionStream(self.session, p.executed_actions, 1.0 / p.action_rate_hz,
                                    lambda: self.hw.arm.state().q_rad)  # fmt: skip
+
+    def start_drag(self) -> None:
+        """End the servo session (controlled stop), then StartDrag(): the hand moves the arm from here on."""
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        if self.dragging:
+            return
+        self._end_session("drag teaching")
+        self.dragging = True  # from here on, disconnect() sends StopDrag()
+        self.hw.arm.start_drag()
+        self._wait_for_mode(lambda mode: mode == MODE_BACKDRIVE, "enter drag mode")
+
+    def stop_drag(self) -> None:
+        """StopDrag(), then a new servo session: actions move the arm again, through every check."""
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        if not self.dragging:
+            return
+        self.hw.arm.stop_drag()
+        self._wait_for_mode(lambda mode: mode != MODE_BACKDRIVE, "leave drag mode")
+        self.dragging = False
+        self.configure()
+
+    def _end_session(self, reason: str) -> None:
+        if self.session is not None:
+            self.session.request_stop(reason)
+            self.session.join(DISCONNECT_WAIT_S)
+            if not self.session.finished.is_set():
+                raise TimeoutError(f"dobot_nova2: the servo session did not end within {DISCONNECT_WAIT_S} s")
+        self.session, self.stream = None, None
+
+    def _wait_for_mode(self, wanted, what: str) -> None:
+        deadline = time.monotonic() + MODE_CHANGE_TIMEOUT_S
+        while not wanted((state := self.hw.arm.state()).mode):
+            if time.monotonic() > deadline:
+                raise ConnectionError(f"dobot_nova2: the arm did not {what} (mode {state.mode_name})")
+            time.sleep(0.01)
 
     @property
     def stop_reason(self) -> str | None:
@@ -154,6 +204,11 @@ class DobotNova2(Robot):
         if not np.all(np.isfinite(vector)):
             raise ValueError(f"dobot_nova2: non-finite action {dict(zip(self.action_names, vector.tolist()))} "
                              "refused, nothing sent")  # fmt: skip
+        if self.dragging:  # the hand moves the arm: nothing goes to it, the gripper follows the command
+            gripper = self.deployment.policy.features.action_layout.gripper
+            if gripper and self.hw.gripper is not None:
+                self.hw.gripper.set_target(float(vector[gripper[0]]))
+            return dict(zip(self.action_names, vector.tolist()))
         self.stream.push(vector, self.config.send_timeout_s)
         return dict(zip(self.action_names, vector.tolist()))
 
@@ -168,6 +223,10 @@ class DobotNova2(Robot):
             if self.session is not None:
                 self.session.request_stop("disconnect")
                 self.session.join(DISCONNECT_WAIT_S)
+            if self.dragging and self.hw is not None:
+                with contextlib.suppress(Exception):  # leave the arm held by its servo, not limp
+                    self.hw.arm.stop_drag()
+                self.dragging = False
         finally:
             for cam in self._cameras.values():
                 with contextlib.suppress(Exception):

@@ -1,0 +1,92 @@
+"""`--teleop.type=nova2_drag`: drag teaching as a LeRobot teleoperator. The robot enters and leaves drag mode itself
+and commands nothing to the arm while dragging; the teleoperator reads the feedback port only (its own connection)
+and returns the pose the hand holds the arm at, with the robot's action names; the jaw button toggles the gripper."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
+from lerobot_teleoperator_nova2_drag import Nova2Drag, Nova2DragConfig
+
+from app.config import CONFIG_DIR, load_config
+from drivers.mock.controller import HandScript, MockController, MockSettings
+
+NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
+SCRIPT = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=1.2, delay_s=0.2,
+                    jaw_presses_s=(0.5,))  # fmt: skip
+
+
+def test_lerobot_builds_the_teleoperator_and_lerobot_teleoperate_lists_it_beside_the_robot(tmp_path):
+    code = "\n".join([
+        "import contextlib, sys",
+        "from lerobot.utils.import_utils import register_third_party_plugins",
+        "register_third_party_plugins()",
+        "from lerobot.teleoperators.config import TeleoperatorConfig",
+        "from lerobot.teleoperators.utils import make_teleoperator_from_config",
+        "t = make_teleoperator_from_config(TeleoperatorConfig.get_choice_class('nova2_drag')())",
+        "print(type(t).__module__, type(t).__name__, list(t.action_features))",
+        "from lerobot.scripts import lerobot_teleoperate",
+        "sys.argv = ['lerobot-teleoperate', '--help']",
+        "with contextlib.suppress(SystemExit):",
+        "    lerobot_teleoperate.main()",
+    ])  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "lerobot_teleoperator_nova2_drag.nova2_drag Nova2Drag" in out.stdout and str(NAMES) in out.stdout
+    choices = [line for line in out.stdout.splitlines() if "--teleop.type {" in line or "--robot.type {" in line]
+    assert any("nova2_drag" in line for line in choices) and any("dobot_nova2" in line for line in choices)
+
+
+def test_drag_teaching_commands_nothing_and_the_teleoperator_follows_the_hand(tmp_path):
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad), hand=SCRIPT)) as mock:
+        ports = {"feedback_port": mock.feedback_port}
+        robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, calibration_dir=tmp_path, drag=True,
+                                            overrides=["robot.connect_timeout_s=1.0"], **ports))  # fmt: skip
+        teleop = Nova2Drag(Nova2DragConfig(calibration_dir=tmp_path, **ports))
+        robot.connect()
+        try:
+            teleop.connect()
+            assert list(teleop.action_features) == list(robot.action_features) == NAMES
+            assert robot.dragging and mock.arrivals("startdrag")
+            servoj_before = len(mock.arrivals("servoj"))
+            first = teleop.get_action()
+            obs = robot.get_observation()
+            assert [first[n] for n in NAMES[:6]] == pytest.approx([obs[n] for n in NAMES[:6]], abs=1e-6)
+            assert first["gripper"] == 1.0
+            period = 1.0 / robot.deployment.policy.action_rate_hz
+            end = time.monotonic() + 2.2
+            while time.monotonic() < end:  # LeRobot's teleoperation loop
+                robot.get_observation()
+                robot.send_action(teleop.get_action())
+                time.sleep(period)
+            last = teleop.get_action()
+            assert len(mock.arrivals("servoj")) == servoj_before  # nothing commanded the arm while dragging
+            moved = np.array([last[n] for n in NAMES[:3]]) - [first[n] for n in NAMES[:3]]
+            assert moved == pytest.approx([0.10, 0.0, 0.0], abs=1e-4)
+            start_rot = pin.exp3(np.array([first[n] for n in NAMES[3:6]]))
+            end_rot = pin.exp3(np.array([last[n] for n in NAMES[3:6]]))
+            assert pin.log3(start_rot.T @ end_rot) == pytest.approx([0.0, 0.0, 0.2], abs=1e-4)
+            assert teleop.presses == 1 and last["gripper"] == 0.0  # one press: closed
+            deadline = time.monotonic() + 3.0
+            while robot.get_observation()["gripper"] > 0.05 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert robot.get_observation()["gripper"] <= 0.05  # the gripper followed the command
+            robot.stop_drag()  # a new servo session: actions move the arm again
+            held = robot.get_observation()
+            action = {n: held[n] for n in NAMES}
+            for _ in range(10):
+                robot.send_action(action)
+                time.sleep(period)
+            assert len(mock.arrivals("servoj")) > servoj_before
+            assert robot.stop_reason is None and mock.alarms() == []
+            robot.start_drag()
+        finally:
+            if teleop.is_connected:
+                teleop.disconnect()
+            robot.disconnect()
+        assert mock.arrivals("stopdrag") and mock.snapshot()["mode"] != 6  # left drag mode on disconnect
