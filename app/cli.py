@@ -34,7 +34,7 @@ def _add_config_args(p: argparse.ArgumentParser, positional: bool = False) -> No
 
 
 # Commands that move the arm: SIGTERM and SIGHUP end them with a controlled stop and keep the record.
-MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup")
+MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup", "record", "replay")
 STOP_SEMANTICS = """stopping:
   Ctrl-C          ends the episode (or move) with a controlled stop: the arm brakes within its limits,
                   then Stop(); `run` then asks whether to go on (with --non-interactive it ends the run)
@@ -236,6 +236,44 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--time-limit-s", type=bounded(float, 1, 3600), help="override the task's episode time limit")
     run.add_argument("--sleeping-policy", action="store_true", help=argparse.SUPPRESS)
 
+    record = sub.add_parser(
+        "record",
+        help="record demonstrations by drag teaching into a LeRobot dataset (the deployment's features)",
+        description=(
+            "Per episode: the task's reset instructions, a slow move to the home pose, drag mode (guide the arm by "
+            "hand; the jaw button toggles the gripper), one frame per action period until the task's time limit "
+            "(or e + Enter / Ctrl-C), keep or discard. Frames hold the deployment's observation (same cameras, "
+            "state vector and units) and the absolute action: the tool pose at the next frame and the gripper "
+            "command. The dataset is finalised on every exit path. With --mock a scripted hand demonstrates."
+        ),
+    )
+    record.add_argument("--task", required=True, help="task name (nova-uad tasks lists them): its instruction is the "
+                        "frames' task")  # fmt: skip
+    record.add_argument("--episodes", type=bounded(int, 1, 10000), default=1, help="episodes to keep (default 1)")
+    _add_config_args(record)
+    record.add_argument("--dataset-root", help="a new folder for the dataset (default datasets/<repo id>)")
+    record.add_argument("--repo-id", help="the dataset's repo id (default local/nova2-<task>)")
+    record.add_argument("--videos", action="store_true", help="store the cameras as MP4 videos (needs FFmpeg), "
+                        "not images")  # fmt: skip
+    record.add_argument("--runs-dir", help="where the Rerun recordings go (default: logging.run_dir, runs/)")
+    record.add_argument("--non-interactive", action="store_true", help="ask nothing; keep every finished episode")
+    record.add_argument("--mock", action="store_true", help="on the mock (a scripted hand demonstrates)")
+    record.add_argument("--time-limit-s", type=bounded(float, 0.1, 3600), help="override the task's episode length")
+
+    replay = sub.add_parser(
+        "replay",
+        help="replay a recorded episode's actions on the arm through the deployment path (IK, streamer, safety)",
+        description=(
+            "Moves slowly to the episode's first pose, then sends each recorded action at the dataset's fps through "
+            "the dobot_nova2 robot's send_action: IK, the Ruckig streamer, the safety checker, ServoJ."
+        ),
+    )
+    replay.add_argument("dataset_root", help="the dataset's folder (what record --dataset-root wrote)")
+    replay.add_argument("episode", type=bounded(int, 0, 10**6), help="the episode's index")
+    replay.add_argument("--repo-id", default="local/replay", help="the dataset's repo id (any name for a local root)")
+    _add_config_args(replay)
+    replay.add_argument("--mock", action="store_true", help="on the mock controller instead")
+
     tasks = sub.add_parser("tasks", help="list the tasks with their instructions; name each broken task file")
     tasks.add_argument("--tasks-dir", help=argparse.SUPPRESS)
 
@@ -349,6 +387,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.task and not args.resume:
         raise UserError("run needs --task NAME (or --resume RUN); nova-uad tasks lists the tasks")
     return run_task_command(args)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from app.runtime.record import run_record_command
+
+    return run_record_command(args)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from app.runtime.replay import run_replay_command
+
+    return run_replay_command(args)
 
 
 def cmd_tasks(args: argparse.Namespace) -> int:
@@ -485,6 +535,8 @@ COMMANDS = {
     "episode": cmd_episode,
     "tune-u": cmd_tune_u,
     "run": cmd_run,
+    "record": cmd_record,
+    "replay": cmd_replay,
     "tasks": cmd_tasks,
     "label": cmd_label,
     "report": cmd_report,

@@ -161,6 +161,19 @@ class DobotNova2(Robot):
         self.dragging = False
         self.configure()
 
+    def move_to_joints(self, goal) -> None:
+        """The slow set-up move (a reset to the home pose) in the controller process with its watchdogs, between
+        servo sessions; not while dragging."""
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        if self.dragging:
+            raise RuntimeError("dobot_nova2: stop_drag() first (the hand holds the arm)")
+        self._end_session("set-up move")
+        try:
+            self.hw.arm.move_to_joints(np.asarray(goal, dtype=float))
+        finally:
+            self.configure()
+
     def _end_session(self, reason: str) -> None:
         if self.session is not None:
             self.session.request_stop(reason)

@@ -1,0 +1,188 @@
+"""`nova-uad record` and `nova-uad replay` on the mock: the scripted hand demonstrates, LeRobot loads the dataset,
+the stored actions are the hand's motion exactly (absolute, configured frame and units), and replaying them, with
+nova-uad's replay and with LeRobot's own lerobot-replay, drives the arm along the recorded path."""
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from app.config import CONFIG_DIR, load_config
+from app.control.kinematics import Nova2Kinematics
+from drivers.dobot.feedback import FeedbackClient
+from drivers.mock.controller import MockController, MockSettings
+
+CLI = [sys.executable, "-m", "app.cli"]
+NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
+SECONDS, FPS = 3.0, 20
+REPO_ID = "local/nova2-button"
+
+
+def record(root, runs, episodes=2, **kwargs):
+    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", str(episodes), "--non-interactive",
+               "--dataset-root", str(root), "--runs-dir", str(runs), "--time-limit-s", str(SECONDS)]  # fmt: skip
+    return subprocess.run(command, capture_output=True, text=True, timeout=300, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    base = tmp_path_factory.mktemp("record")
+    proc = record(base / "dataset", base / "runs", cwd=base)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return base / "dataset", base / "runs", proc.stdout
+
+
+def episode(root, index):
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=root, episodes=[index])
+    columns = ds.hf_dataset.select_columns(["action", "observation.state"]).with_format("numpy")
+    return np.asarray(columns["action"], dtype=float), np.asarray(columns["observation.state"], dtype=float)
+
+
+def kinematics():
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    return Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+
+
+def test_lerobot_loads_the_dataset_with_the_deployment_features(recorded, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+    from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
+
+    root, runs, stdout = recorded
+    ds = LeRobotDataset(REPO_ID, root=root)
+    assert ds.num_episodes == 2 and ds.fps == FPS and ds.meta.robot_type == "dobot_nova2"
+    assert ds.num_frames == 2 * int(SECONDS * FPS)  # frames = duration x rate per episode
+    robot = DobotNova2(DobotNova2Config(calibration_dir=tmp_path))
+    assert ds.features["action"]["names"] == list(robot.action_features) == NAMES
+    assert ds.features["observation.state"]["names"] == [k for k, v in robot.observation_features.items() if v is float]
+    for key in ("front", "wrist"):
+        assert ds.features[f"observation.images.{key}"]["dtype"] == "image"  # images, not videos, by default
+        assert tuple(ds.features[f"observation.images.{key}"]["shape"]) == robot.observation_features[key]
+    frame = ds[0]
+    assert frame["task"] == "press the button" and frame["observation.images.front"].shape == (3, 224, 224)
+    assert len(list(runs.glob("*-button-record/episode-*.rrd"))) == 2  # a Rerun recording per episode
+    assert stdout.strip().splitlines()[-1] == f"dataset: {root}"
+
+
+def test_the_stored_actions_are_the_hand_motion_exactly(recorded):
+    root, _, _ = recorded
+    for index in (0, 1):
+        actions, states = episode(root, index)
+        assert np.abs(actions[:-1, :6] - states[1:, :6]).max() < 1e-6  # action_t = the pose at frame t+1
+        start = pin.SE3(pin.exp3(states[0, 3:6]), states[0, :3])
+        end = pin.SE3(pin.exp3(actions[-1, 3:6]), actions[-1, :3])
+        assert end.translation - start.translation == pytest.approx([0.10, 0.0, 0.0], abs=1e-3)  # base x
+        assert pin.log3(start.rotation.T @ end.rotation) == pytest.approx([0.0, 0.0, 0.2], abs=5e-3)  # tool z
+        gripper = actions[:, 6]  # the jaw button at 0.5 s closes the gripper, at 1.8 s opens it again
+        assert gripper[0] == 1.0 and gripper.min() == 0.0 and gripper[-1] == 1.0
+        assert np.count_nonzero(np.diff(gripper)) == 2
+
+
+def path_distance(points, path):
+    """The distance from each point to the polyline through ``path`` (and the index of the nearest vertex)."""
+    a, b = path[:-1], path[1:]
+    out, nearest = [], []
+    for p in points:
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
+        d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+        out.append(d.min())
+        nearest.append(int(d.argmin()))
+    return np.array(out), nearest
+
+
+def test_round_trip_replay_follows_the_recorded_tool_trajectory(recorded, tmp_path):
+    from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
+
+    from app.runtime.replay import replay_actions, start_joints
+
+    root, _, _ = recorded
+    actions, states = episode(root, 0)
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    kin = kinematics()
+    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
+        robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
+                                            calibration_dir=tmp_path))  # fmt: skip
+        robot.connect()
+        try:
+            robot.move_to_joints(start_joints(robot, states[0], NAMES))  # the known start alignment
+            since = time.monotonic_ns()
+            replay_actions(robot, actions, NAMES, FPS)
+        finally:
+            robot.disconnect()
+        poses = [kin.fk(np.asarray(q)) for _, q, _ in mock.motion(since)]
+        assert mock.alarms() == []
+    path = np.array([p.translation for p in poses])
+    recorded_path = np.vstack([states[:, :3], actions[-1:, :3]])
+    distance, nearest = path_distance(recorded_path, path)
+    assert distance.max() < 1e-3, f"{np.round(distance * 1000, 2)} mm"  # within 1 mm of the replayed tool path
+    for k, i in enumerate(nearest):
+        target = pin.exp3(np.vstack([states[:, 3:6], actions[-1:, 3:6]])[k])
+        assert np.linalg.norm(pin.log3(target.T @ poses[i].rotation)) < 0.01
+    assert np.linalg.norm(path[-1] - actions[-1, :3]) < 1e-3  # at rest at the last action
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_lerobot_replay_replays_the_episode_on_a_standalone_mock(recorded, tmp_path):
+    root, _, _ = recorded
+    actions, states = episode(root, 0)
+    dashboard, feedback = free_port(), free_port()
+    mock = subprocess.Popen([*CLI, "mock", "--dashboard-port", str(dashboard), "--feedback-port", str(feedback)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)  # fmt: skip
+    try:
+        assert "serving" in mock.stdout.readline()
+        replay = subprocess.run(
+            [sys.executable, "-m", "lerobot.scripts.lerobot_replay", "--robot.type=dobot_nova2",
+             f"--robot.dashboard_port={dashboard}", f"--robot.feedback_port={feedback}",
+             f"--robot.calibration_dir={tmp_path / 'calibration'}", f"--dataset.repo_id={REPO_ID}",
+             f"--dataset.root={root}", "--dataset.episode=0", "--play_sounds=false"],
+            capture_output=True, text=True, timeout=240, cwd=tmp_path)  # fmt: skip
+        assert replay.returncode == 0, replay.stderr[-3000:]
+        client = FeedbackClient("127.0.0.1", feedback, stale_after_s=1.0).start()
+        try:
+            q = np.radians(np.asarray(client.wait_for_packet(2.0)["QActual"], dtype=float))
+        finally:
+            client.stop()
+    finally:
+        mock.send_signal(signal.SIGINT)
+        mock.wait(10)
+    end = kinematics().fk(q)
+    # lerobot-replay disconnects after its last send_action: the arm brakes to rest from where it was, and the
+    # hand had come to rest well before the episode's end, so that is the last action's pose.
+    assert np.linalg.norm(end.translation - actions[-1, :3]) < 2e-3
+    assert end.translation[0] - states[0, 0] == pytest.approx(0.10, abs=2e-3)
+    assert np.linalg.norm(pin.log3(pin.exp3(actions[-1, 3:6]).T @ end.rotation)) < 0.01
+
+
+def test_sigterm_during_an_episode_leaves_a_valid_dataset_with_the_kept_episodes(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "dataset"
+    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "3", "--non-interactive",
+               "--dataset-root", str(root), "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "2"]  # fmt: skip
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    lines = []
+    deadline = time.monotonic() + 240
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("drag mode") and any(entry.startswith("episode 0 saved") for entry in lines):
+            time.sleep(0.5)  # inside episode 1
+            proc.send_signal(signal.SIGTERM)
+            break
+        assert time.monotonic() < deadline, "".join(lines)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+    assert "episode 1 discarded: SIGTERM received" in out
+    ds = LeRobotDataset(REPO_ID, root=root)
+    assert ds.num_episodes == 1 and ds.num_frames == 2 * FPS
