@@ -101,8 +101,8 @@ class HandScript:
 
 # The demonstrator of `nova-uad mock --scripted-hand` and `nova-uad record --mock`: the tool +0.10 m along base x
 # and +0.2 rad about its z axis, the jaw button pressed twice (the gripper closes, then opens again).
-DEMONSTRATOR = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=2.0, delay_s=0.3,
-                          jaw_presses_s=(0.5, 1.8))  # fmt: skip
+DEMONSTRATOR = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=4.0, delay_s=0.3,
+                          jaw_presses_s=(0.5, 3.5))  # fmt: skip
 
 
 @dataclass

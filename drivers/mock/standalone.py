@@ -21,8 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--scripted-hand",
         action="store_true",
-        help="a hand moves the arm in drag mode: the tool +0.10 m along base x and +0.2 rad about its z over 2 s, "
-        "0.3 s after drag mode begins, the jaw button pressed at 0.5 s and 1.8 s (a demonstrator for drag teaching)",
+        help="a hand moves the arm in drag mode: the tool +0.10 m along base x and +0.2 rad about its z over 4 s, "
+        "0.3 s after drag mode begins, the jaw button pressed at 0.5 s and 3.5 s (a demonstrator for drag teaching)",
     )
 
 
