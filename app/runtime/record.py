@@ -149,9 +149,11 @@ class Recorder:
     # ------------------------------------------------------------------ episodes
     def episodes(self, target: int) -> None:
         say = self.say
+        index = -1  # every attempt has its own number (and Rerun recording); kept ones are the dataset's episodes
         while len(self.saved_frames) < target:
-            index = len(self.saved_frames)
-            say(f"\nepisode {index} ({index} of {target} kept) - task {self.task.name}: {self.task.instruction}")
+            index += 1
+            kept = len(self.saved_frames)
+            say(f"\nepisode {index} ({kept} of {target} kept) - task {self.task.name}: {self.task.instruction}")
             if self.operator.interactive:
                 self.operator.ask(f"reset: {self.task.reset}\npress Enter when the scene is ready ")
             say("moving to the home pose ...")
@@ -179,7 +181,8 @@ class Recorder:
                 if keep:
                     self.dataset.save_episode()
                     self.saved_frames.append(frames)
-                    say(f"episode {index} saved ({len(self.saved_frames)} of {target})")
+                    n = len(self.saved_frames)
+                    say(f"episode {index} saved as the dataset's episode {n - 1} ({n} of {target})")
                 else:
                     self.dataset.clear_episode_buffer()
                     say(f"episode {index} discarded")

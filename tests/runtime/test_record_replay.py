@@ -191,7 +191,7 @@ def test_sigterm_during_an_episode_leaves_a_valid_dataset_with_the_kept_episodes
     deadline = time.monotonic() + 240
     for line in proc.stdout:
         lines.append(line)
-        if line.startswith("drag mode") and any(entry.startswith("episode 0 saved") for entry in lines):
+        if line.startswith("drag mode") and any(entry.startswith("episode 0 saved as") for entry in lines):
             time.sleep(0.5)  # inside episode 1
             proc.send_signal(signal.SIGTERM)
             break
@@ -221,3 +221,20 @@ def test_the_readme_recording_commands_are_this_cli_s(tmp_path):
         if words[1] == "record" and args.mock:
             assert args.non_interactive and args.episodes == 2 and args.time_limit_s == SECONDS
     assert any(line.startswith(".venv/bin/lerobot-replay --robot.type=dobot_nova2 ") for line in lines)
+
+
+def test_the_operator_discards_one_episode_and_keeps_the_next(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "dataset"
+    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "1", "--dataset-root", str(root),
+               "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "1"]  # fmt: skip
+    # reset Enter, keep? n; reset Enter, keep? Enter (yes)
+    proc = subprocess.run(command, input="\nn\n\n\n", capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "episode 0 discarded" in proc.stdout and "episode 1 saved as the dataset's episode 0 (1 of 1)" in proc.stdout
+    assert "reset: " + "Put the button" in proc.stdout and "keep this episode? [Y/n]" in proc.stdout
+    ds = LeRobotDataset(REPO_ID, root=root)
+    assert ds.num_episodes == 1 and ds.num_frames == FPS
+    recordings = sorted(p.name for p in (tmp_path / "runs").glob("*/episode-*.rrd"))
+    assert recordings == ["episode-0000.rrd", "episode-0001.rrd"]  # one per attempt, the discarded one too
