@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "frames' task")  # fmt: skip
     record.add_argument("--episodes", type=bounded(int, 1, 10000), default=1, help="episodes to keep (default 1)")
     _add_config_args(record)
-    record.add_argument("--dataset-root", help="a new folder for the dataset (default datasets/local--nova2-<task>)")
+    record.add_argument("--dataset-root", help="a new folder for the dataset (default ./datasets/local--nova2-<task>)")
     record.add_argument("--repo-id", help="the dataset's repo id (default local/nova2-<task>)")
     record.add_argument("--videos", action="store_true", help="store the cameras as MP4 videos (needs FFmpeg), "
                         "not images")  # fmt: skip

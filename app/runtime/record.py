@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import REPO_ROOT, dump_yaml, load_config
+from app.config import dump_yaml, load_config
 from app.errors import StopSignal, UserError
 from app.runtime.operator import END_KEY, Operator
 from tasks import get_task
@@ -259,7 +259,8 @@ def run_record_command(args) -> int:
     if float(rate) != int(rate):
         raise UserError(f"policy.action_rate_hz {rate}: a LeRobot dataset needs an integer fps")
     args.repo_id = args.repo_id or f"{DEFAULT_REPO_PREFIX}-{task.name}"
-    root = Path(args.dataset_root) if args.dataset_root else REPO_ROOT / "datasets" / args.repo_id.replace("/", "--")
+    default_root = Path("datasets") / args.repo_id.replace("/", "--")
+    root = (Path(args.dataset_root) if args.dataset_root else default_root).absolute()
     if root.exists() and any(root.iterdir()):
         raise UserError(f"--dataset-root {root}: exists and is not empty (a new dataset needs a new folder)")
     if root.exists():
@@ -267,7 +268,7 @@ def run_record_command(args) -> int:
     if not args.mock and not task.instruction_verified and args.non_interactive:
         raise UserError(f"task {task.name}: instruction {task.instruction!r} is unverified; confirm it "
                         "interactively before recording on the real arm")  # fmt: skip
-    base = Path(args.runs_dir) if args.runs_dir else REPO_ROOT / cfg.logging.run_dir
+    base = Path(args.runs_dir).absolute() if args.runs_dir else cfg.logging.runs_path()
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     run_dir = base / f"{stamp}-{secrets.token_hex(3)}-{task.name}-record"
     operator = Operator(interactive=not args.non_interactive)
