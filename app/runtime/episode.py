@@ -34,7 +34,7 @@ from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop, joint_logger
 from app.runtime.smoothness import smoothness, speeds_at_action_start
 from app.runtime.timeline import ChunkTiming, compute_figures
-from drivers.cameras.stream import CameraStalled, CameraStream, open_camera
+from drivers.cameras.stream import CameraStalled, CameraStream, CameraWatchdog, open_camera
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
 
 MIN_FREE_DISK_BYTES = 512 * 1024**2
@@ -207,6 +207,9 @@ class EpisodeRunner:
         else:
             loop = ServoLoop(cfg, hw.arm, MotionController(cfg, hw.kinematics), hw.gripper, recorder,
                              joint_logger(recorder) if recorder is not None else None).start()  # fmt: skip
+        # A camera that vanishes stops the arm at its timeout, whenever the next observation would be taken.
+        camera_watchdog = CameraWatchdog(hw.cameras.values(), lambda reason: loop.request_stop(reason, fault=True))
+        camera_watchdog.start()
         timings: list[ChunkTiming] = []
         inflight = None  # (handle, request_ns, executed count at request, q_ref)
         last_latency_s = None
@@ -299,6 +302,7 @@ class EpisodeRunner:
         finally:
             loop.request_stop("episode ended")
             ended_by = _join_braking(loop) or ended_by
+            camera_watchdog.stop()
         figures = compute_figures(loop.executed, timings, timings[0].request_ns if timings else start_ns,
                                   loop.action_period_ns)  # fmt: skip
         if recorder is not None:

@@ -210,3 +210,65 @@ def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_
         assert proc.returncode == 0 and "operator stop (Ctrl-C)" in record["stop_reason"]
     else:
         assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
+
+
+# ---------------------------------------------------------------- silence watched continuously
+
+
+class _VanishingCamera:
+    """A camera at ~100 fps that stops delivering once ``gone`` is set (each read times out)."""
+
+    def __init__(self):
+        self.gone = False
+        self.last_ns = 0
+
+    def connect(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+    def async_read(self, timeout_ms=200):
+        time.sleep(0.01)
+        if self.gone:
+            time.sleep(timeout_ms / 1000)
+            raise TimeoutError("no frame")
+        self.last_ns = time.monotonic_ns()
+        return np.zeros((4, 4, 3), dtype=np.uint8)
+
+
+def test_a_camera_that_vanishes_is_reported_at_its_timeout_not_at_the_next_observation():
+    from drivers.cameras.stream import CameraStream, CameraWatchdog
+
+    camera = _VanishingCamera()
+    stream = CameraStream("front", camera, stale_after_s=0.3).start()
+    fired = []
+    watchdog = CameraWatchdog([stream], lambda reason: fired.append((time.monotonic_ns(), reason))).start()
+    try:
+        time.sleep(0.5)
+        assert not fired  # delivering: nothing to report
+        camera.gone = True
+        deadline = time.monotonic() + 2.0
+        while not fired and time.monotonic() < deadline:
+            time.sleep(0.005)
+    finally:
+        watchdog.stop()
+        stream.stop()
+    assert fired and "camera front: no new frame" in fired[0][1]
+    after_last_frame = (fired[0][0] - camera.last_ns) / 1e9
+    assert 0.3 <= after_last_frame <= 0.3 + 2 * 0.008, after_last_frame  # the timeout + 2 servo periods
+
+
+def test_a_camera_that_vanishes_mid_episode_stops_the_arm_at_its_timeout(tmp_path):
+    cfg = sim_cfg(**{"safety.camera_stale_s": 0.5})
+    streams = []
+
+    def vanish(world, hw, runner):
+        streams.append(hw.cameras["front"])
+        hw.cameras["front"].camera.stalled = True
+
+    result, snapshot = run_episode(tmp_path, cfg, seconds=6.0, fault=vanish)
+    assert_stopped(result, snapshot, "camera front: no new frame")
+    # from the last frame (a read already under way when the camera vanished may still deliver one)
+    detected_s = (result.controller["stop_started_ns"] - streams[0].last_frame_ns) / 1e9
+    assert 0.5 <= detected_s <= 0.5 + 2 * cfg.robot.servo_period_s, detected_s  # was up to a chunk later
