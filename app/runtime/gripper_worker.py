@@ -12,6 +12,7 @@ from drivers.gripper.base import GripperFault, GripperTimeout
 
 MIN_CHANGE = 0.02  # fraction of the stroke worth a new command
 STATUS_EVERY_S = 0.1
+STALE_MARGIN_S = 0.001  # checked just after the newest status goes stale
 
 
 class GripperWorker:
@@ -38,9 +39,15 @@ class GripperWorker:
         self._target = min(max(fraction_open, 0.0), 1.0)
         self._wake.set()
 
+    def _next_check_s(self) -> float:
+        """Until the next status poll: STATUS_EVERY_S, or sooner when the newest status goes stale before then
+        (a silent bus is reported at its timeout, not up to a poll later)."""
+        stale_in = getattr(self.gripper, "stale_in_s", lambda: None)()
+        return STATUS_EVERY_S if stale_in is None else min(STATUS_EVERY_S, stale_in + STALE_MARGIN_S)
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._wake.wait(STATUS_EVERY_S)
+            self._wake.wait(self._next_check_s())
             self._wake.clear()
             try:
                 target = self._target

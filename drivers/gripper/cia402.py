@@ -349,15 +349,34 @@ class Cia402Gripper:
             self._status_count += 1
             self._status_received.notify_all()
 
+    @property
+    def last_status_ns(self) -> int:
+        """When the newest status PDO arrived (monotonic ns; 0: none yet)."""
+        return self._status_at_ns or 0
+
+    def stale_in_s(self) -> float | None:
+        """Seconds until the newest status PDO is older than ``reply_timeout_s`` (0: it is), None before the
+        first: the worker checks the node then, so that a silent bus is reported at its timeout, not a poll
+        later."""
+        if self._status_at_ns is None:
+            return None
+        return max(0.0, self.cfg.reply_timeout_s - (time.monotonic_ns() - self._status_at_ns) / 1e9)
+
     def _wait_for_status(self, condition=None, what: str = "a status PDO") -> None:
+        """Wait for ``condition`` on the status PDOs, for up to ``reply_timeout_s``; once the first status came,
+        a bus that falls silent meanwhile ends the wait when the newest status is ``reply_timeout_s`` old
+        (the staleness bound of :meth:`_check_status_fresh`), not a whole timeout after the wait began."""
         condition = condition or (lambda: self._status_at_ns is not None)
         deadline = time.monotonic() + self.cfg.reply_timeout_s
         with self._status_received:
             while not condition():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                stale_in = self.stale_in_s()
+                if stale_in is not None and stale_in <= 0:
+                    self._check_status_fresh()  # raises: the bus went silent while waiting
+                remaining = min(deadline - time.monotonic(), stale_in if stale_in is not None else float("inf"))
+                if deadline - time.monotonic() <= 0:
                     raise GripperTimeout(f"{self.label}: no {what} within {self.cfg.reply_timeout_s} s")
-                self._status_received.wait(remaining)
+                self._status_received.wait(max(remaining, 1e-4))
 
     def _wait_for_heartbeat(self) -> None:
         timeout = self.cfg.canopen.heartbeat_timeout_s

@@ -272,3 +272,39 @@ def test_a_camera_that_vanishes_mid_episode_stops_the_arm_at_its_timeout(tmp_pat
     # from the last frame (a read already under way when the camera vanished may still deliver one)
     detected_s = (result.controller["stop_started_ns"] - streams[0].last_frame_ns) / 1e9
     assert 0.5 <= detected_s <= 0.5 + 2 * cfg.robot.servo_period_s, detected_s  # was up to a chunk later
+
+
+def test_a_gripper_that_falls_silent_during_a_set_point_is_reported_at_its_timeout():
+    import dataclasses
+    import uuid
+
+    from app.config import load_config
+    from app.runtime.gripper_worker import GripperWorker
+    from drivers.gripper.cia402 import Cia402Gripper
+    from drivers.mock.gripper import MockCia402Gripper
+
+    cfg = dataclasses.replace(load_config(CONFIG_DIR / "sim.yaml").gripper, reply_timeout_s=0.3,
+                              can_channel=f"test-{uuid.uuid4().hex[:8]}")  # fmt: skip
+    with MockCia402Gripper(cfg.can_channel, cfg.node_id, cfg.eds_path()) as node:
+        gripper = Cia402Gripper(cfg)
+        try:
+            gripper.enable()
+            worker = GripperWorker(gripper, gripper.status().position).start()
+            try:
+                time.sleep(0.1)
+                node.silent = True
+                last_status_ns = gripper.status().received_ns  # the last one before the silence
+                time.sleep(0.2)  # still within the timeout: the next set-point waits for its acknowledge
+                worker.set_target(0.2)
+                deadline = time.monotonic() + 2.0
+                while worker.error is None and time.monotonic() < deadline:
+                    time.sleep(0.002)
+                reported_ns = time.monotonic_ns()
+            finally:
+                worker.stop()
+        finally:
+            gripper.close()
+    assert worker.error is not None and "no status PDO" in worker.error, worker.error
+    silent_s = (reported_ns - last_status_ns) / 1e9
+    # the timeout + 2 servo periods from the last status, not the acknowledge wait's own timeout after it began
+    assert silent_s <= 0.3 + 2 * 0.008, (silent_s, worker.error)
