@@ -408,6 +408,8 @@ class Controller:
             ex["last_command"] = q
 
         loop.after_tick, loop.after_brake_tick, loop.heartbeat = after_tick, after_brake_tick, self.heartbeat
+        # the main process's stop request is read before each tick's ServoJ, not a tick later in after_tick
+        loop.poll_stop = lambda: (request := self.stop_requested()) is not None and loop.request_stop(*request)
         # Delivering Stop() may wait on a slow controller for seconds: not a hang (the watcher only judges
         # the heartbeat while something is streamed).
         loop.streaming_ended = lambda: ex.__setitem__("servo_active", 0)

@@ -116,6 +116,7 @@ class ServoLoop:
         self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
         self.heartbeat = None  # called while the controlled stop waits (the controller process's liveness)
         self.streaming_ended = None  # called before Stop() is delivered: nothing is streamed from here on
+        self.poll_stop = None  # called first thing every tick: a stop asked for elsewhere takes effect this tick
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
         self._cut_braking = threading.Event()
@@ -294,6 +295,8 @@ class ServoLoop:
                 now_ns = time.monotonic_ns()
                 consecutive_overruns = self._count_overrun(now_ns, consecutive_overruns)
                 self.tick_ns.append(now_ns)
+                if self.poll_stop is not None:
+                    self.poll_stop()
                 with self._lock:
                     request = self._stop_request
                 if request is not None:
