@@ -120,6 +120,7 @@ class ServoLoop:
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
         self._cut_braking = threading.Event()
+        self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
@@ -173,6 +174,9 @@ class ServoLoop:
         state = self.arm.state()  # raises on stale or lost feedback
         reason = controller_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
         if reason:
+            # The arm is not where its command is (pushed, blocked): braking along the plan would drag it back
+            # to the command at the controller's speed; Stop() where it is instead.
+            self._stop_in_place = reason.startswith("tracking error")
             raise Fault(reason)
         if self.gripper is not None and self.gripper.error:
             raise Fault(self.gripper.error)
@@ -374,6 +378,8 @@ class ServoLoop:
         self.stopped_at_rest = self._measured_at_rest()
 
     def _brake(self) -> None:
+        if self._stop_in_place:
+            return
         self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
         deadline = time.monotonic() + BRAKE_TIMEOUT_S
         next_tick = time.monotonic()
