@@ -38,7 +38,7 @@ from drivers.cameras.stream import CameraStalled, CameraStream, CameraWatchdog, 
 from drivers.dobot.arm import NovaArm, StaleFeedbackError
 
 MIN_FREE_DISK_BYTES = 512 * 1024**2
-DISK_CHECK_EVERY_S = 1.0
+DISK_CHECK_EVERY_S = 0.008  # a statvfs costs microseconds: a full disk stops the arm within a servo period or two
 _FIRST_EPISODE_OF_PROCESS = [True]
 
 
@@ -234,7 +234,7 @@ class EpisodeRunner:
                 if time.monotonic() >= deadline:
                     loop.request_stop("time limit")
                     break
-                if time.monotonic() >= next_disk_check:  # a statvfs a second, not one per 2 ms poll
+                if time.monotonic() >= next_disk_check:  # a statvfs per servo period, not one per 2 ms poll
                     next_disk_check = time.monotonic() + DISK_CHECK_EVERY_S
                     if shutil.disk_usage(self.run_dir).free < MIN_FREE_DISK_BYTES:
                         loop.request_stop("disk almost full", fault=True)
