@@ -8,20 +8,37 @@ injected: by the mock (``MockController`` fault injection), inside the episode's
 camera, the gripper, the disk, the policy, the operator), or from outside (signals, killing the
 main or the controller process). Then, per row:
 
-- detected after: from the injection to the tick at which the controller process started its
-  controlled stop (its own clock, the system's monotonic one);
+- detected after: from the first evidence of the fault reaching the app to the first command of the
+  controlled stop the mock received (its kernel receive stamp of the first braking ServoJ or of
+  Stop()). The evidence: for a fault seen in a packet, the first feedback packet after the injection
+  that shows it (a packet log the bench keeps on the mock's feedback port beside the app's); for a
+  lagging queue, the first packet whose CurrentCommandId is more than ``safety.max_queue_lag`` behind
+  the ServoJ received (the fault is defined by that limit); for a refused ServoJ or a silent reply,
+  the mock's receive stamp of the first ServoJ after the injection; for a camera or the gripper falling
+  silent, the last frame or status PDO the app received; for a SIGKILL, the moment the killed process
+  had exited as the survivor sees it (a zombie, or the controller reparented; the kernel frees a large
+  process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
+  unreachable or out-of-box target, a failing inference), the release of the first chunk carrying it
+  (a stalled one: its request); otherwise the injection. Where
+  no command of the stop reached the mock within a servo period of the app's decision (the link was
+  down or blocked), the controller process's own stamp of its decision is shown, marked ``*``;
 - arm at rest after: from the injection to the first moment the mock's own joints stay below
   1 mrad/s (the mock's physics log, not the app's bookkeeping);
-- braking distance: how far the mock's joints went after the injection (rad, and mm at the tool by
-  the app's kinematics), beside the distance the configured limits allow from the speed the arm had
-  (detection budget x speed + v^2 / 2a + v a / 2j + the arm's own lag x speed);
+- braking distance: how far the mock's joints went from the start of the controlled stop (rad, and
+  mm at the tool by the app's kinematics), beside the distance the configured limits allow: per
+  joint, the time-optimal jerk-limited stop (``robot.max_acceleration_rad_s2``,
+  ``robot.max_jerk_rad_s3``) from the COMMANDED velocity and acceleration at the stop's start (finite
+  differences, at the servo period, of the ServoJ targets the mock received), which is what the
+  streamer brakes from, plus the arm's known lag behind its command (the mock's tracking lag and the
+  commands in flight, two servo periods, at the commanded speed);
 - Stop() delivered: the mock received Stop() after the injection (and no ServoJ after it);
 - record kept, recording readable (`rerun rrd verify`; after SIGKILL, `rerun rrd stats`), exit code.
 
 Targets: detection within 2 servo periods of the first evidence for faults seen in a packet, reply
 or signal, within the configured timeout + 2 servo periods for faults defined by silence; at rest
-within the allowed distance; Stop() whenever a link is up; every record kept but after SIGKILL of
-the main process; every recording readable. The README's "What happens when something goes
+within the allowed distance (each joint; 10% + 1 mrad for the finite differences); Stop() whenever
+a link is up; every record kept but after SIGKILL of the main process (n.a. there: the process is
+gone); every recording readable. The README's "What happens when something goes
 wrong" table is generated from :data:`FAULTS` (``nova-uad bench faults --markdown``).
 """
 
@@ -31,6 +48,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -94,11 +112,12 @@ FAULTS: tuple[FaultCase, ...] = (
               "stop: connection lost; Stop() after one reconnect", "cannot be streamed to; Stop() after a reconnect"),
     FaultCase("controller reboot", "mock", ("reboot", 0.3), "packet", "stop: connection lost",
               "the controller drops every link and comes back disabled", link_up=False),
-    FaultCase("reply delay 20 ms", "mock", ("delay_replies", 0.02), "packet", "stop: servo loop overran ... ticks",
-              BRAKE),
-    FaultCase("reply delay 200 ms", "mock", ("delay_replies", 0.2), "packet", "stop: no reply to ServoJ within ...",
+    # A slow reply is a fault defined by silence: the ServoJ reply deadline (an overrun run may end it sooner).
+    FaultCase("reply delay 20 ms", "mock", ("delay_replies", 0.02), "silence", "stop: servo loop overran ... ticks",
               BRAKE, "robot.servoj_reply_timeout_s"),
-    FaultCase("reply delay 2000 ms", "mock", ("delay_replies", 2.0), "packet", "stop: no reply to ServoJ within ...",
+    FaultCase("reply delay 200 ms", "mock", ("delay_replies", 0.2), "silence", "stop: no reply to ServoJ within ...",
+              BRAKE, "robot.servoj_reply_timeout_s"),
+    FaultCase("reply delay 2000 ms", "mock", ("delay_replies", 2.0), "silence", "stop: no reply to ServoJ within ...",
               BRAKE, "robot.servoj_reply_timeout_s"),
     FaultCase("unsolicited reply", "mock", ("send_unsolicited_reply", "0,{},GetErrorID();"), "none",
               "nothing: the stray line is skipped", "keeps moving"),
@@ -184,6 +203,16 @@ def _sweep_engine(cfg: Config, case: FaultCase):
             actions[:, -1] = 0.5 + 0.4 * sign
             return actions
 
+        def _compute(self, handle) -> None:
+            faulty = any(fail[k] for k in ("nan", "ik", "box", "fails", "stalls"))
+            requested_ns = time.monotonic_ns()
+            try:
+                super()._compute(handle)
+            finally:
+                if faulty and "evidence_ns" not in fail:  # the first faulty chunk reached the app: released or failed
+                    fail["evidence_ns"] = requested_ns if fail["stalls"] else (handle.times.urgent_release_ns
+                                                                               or time.monotonic_ns())  # fmt: skip
+
     engine = SweepEngine(cfg, EngineSettings.from_config(cfg), 0.03, 0.005)
     return engine, fail
 
@@ -235,6 +264,13 @@ def run_fault_episode(args) -> int:
     finally:
         engine.close()
         hw.close()
+        # a silence begins at the last sign of life (a read under way at the injection may still deliver)
+        if case.inject[0] == "camera":
+            (out / "silence_from_ns").write_text(str(hw.cameras["front"].last_frame_ns))
+        elif case.inject[0] == "gripper silent":
+            (out / "silence_from_ns").write_text(str(hw.gripper.gripper.last_status_ns))
+        elif "evidence_ns" in fail:  # a policy fault: the first chunk carrying it (a stall: its request)
+            (out / "evidence_ns").write_text(str(fail["evidence_ns"]))
     print(json.dumps({"stop_reason": result.stop_reason, "faulted": result.faulted}), flush=True)
     return 1 if result.faulted else 0
 
@@ -258,10 +294,57 @@ def controller_children(pid: int) -> list[int]:
     return found
 
 
-def _allowed_distance(cfg: Config, speed: np.ndarray, budget_s: float) -> np.ndarray:
-    a = np.asarray(cfg.robot.max_acceleration_rad_s2)
-    j = np.asarray(cfg.robot.max_jerk_rad_s3)
-    return speed * (budget_s + MOCK_LAG_S) + speed**2 / (2 * a) + speed * a / (2 * j)
+def stop_distance(v0, a0, a_max, j_max) -> np.ndarray:
+    """Per joint, the farthest a time-optimal jerk-limited stop (to zero velocity and acceleration) from
+    velocity ``v0`` and acceleration ``a0`` takes the joint from where it starts, either way (|a| <= a_max,
+    |jerk| <= j_max; rad, >= 0): jerk to the peak deceleration (a_max, or less when the speed is low),
+    hold it, jerk back to zero at rest. An acceleration against the motion that would stop it by itself
+    overshoots zero velocity (the acceleration cannot vanish at once): the stop then runs the other way."""
+    out = []
+    for v, a, amax, jmax in zip(*np.broadcast_arrays(*(np.atleast_1d(x) for x in (v0, a0, a_max, j_max)))):
+        v, a, amax, jmax = float(v), float(a), float(amax), float(jmax)
+        sign = 1.0 if v + a * abs(a) / (2 * jmax) >= 0 else -1.0  # the velocity left once a is brought to 0
+        v, a = sign * v, sign * a
+        peak_sq = jmax * v + a * a / 2
+        peak = amax if peak_sq >= amax**2 else np.sqrt(max(peak_sq, 0.0))
+        hold = (v + a * a / (2 * jmax) - peak**2 / jmax) / peak if peak_sq >= amax**2 else 0.0
+        p, farthest = 0.0, 0.0
+        for jerk, t in ((-jmax, (a + peak) / jmax), (0.0, hold), (jmax, peak / jmax)):
+            for dt in np.linspace(0.0, max(t, 0.0), 50)[1:]:  # the extremes inside a phase too
+                farthest = max(farthest, abs(p + v * dt + a * dt * dt / 2 + jerk * dt**3 / 6))
+            t = max(t, 0.0)
+            p += v * t + a * t * t / 2 + jerk * t**3 / 6
+            v += a * t + jerk * t * t / 2
+            a += jerk * t
+        out.append(max(farthest, abs(p)))
+    return np.asarray(out)
+
+
+def commanded_state(targets: np.ndarray, k: int, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(position, velocity, acceleration) of the command stream at command ``k``: finite differences of
+    the ServoJ targets at the servo period (Ruckig's grid), velocity taken at the command itself."""
+    c = targets[max(k - 2, 0) : k + 1]
+    while len(c) < 3:
+        c = np.vstack([c[:1], c])
+    a = (c[2] - 2 * c[1] + c[0]) / period_s**2
+    v = (c[2] - c[1]) / period_s + a * period_s / 2
+    return c[2], v, a
+
+
+def allowed_distance(cfg: Config, v0: np.ndarray, a0: np.ndarray, measured_speed, extra_s: float = 0.0) -> np.ndarray:
+    """Per joint, the braking the configured limits allow from the commanded (v0, a0): the arm's known lag
+    behind its command (MOCK_LAG_S and the two commands in flight) at the commanded speed (or the measured
+    one, where the arm still moves faster: a reversal of the command reaches it that lag later), ``extra_s`` more
+    of motion at that speed (a stop whose start is not known: the detection budget), then the time-optimal
+    jerk-limited stop."""
+    r = cfg.robot
+    scale = float(getattr(cfg.safety, "speed_scale", 1.0))  # the streamer's limits, where the config scales them
+    a_max, j_max = np.asarray(r.max_acceleration_rad_s2) * scale, np.asarray(r.max_jerk_rad_s3) * scale
+    v, a = np.abs(v0), np.where(v0 >= 0, a0, -a0)  # in the direction of motion
+    ahead = v * extra_s + np.maximum(a, 0) * extra_s**2 / 2
+    v_then = np.minimum(v + np.maximum(a, 0) * extra_s, np.asarray(r.max_velocity_rad_s) * scale)
+    lag = np.maximum(v_then, np.abs(measured_speed)) * (MOCK_LAG_S + 2 * r.servo_period_s)
+    return ahead + lag + stop_distance(v_then, a, a_max, j_max)
 
 
 def _budget_s(cfg: Config, case: FaultCase) -> float:
@@ -300,12 +383,91 @@ def _recording_readable(recordings: list[Path], killed: bool) -> bool | None:
     return proc.returncode == 0
 
 
+class PacketLog:
+    """The mock's feedback stream as a second client receives it (the app's packets, same loop, same time):
+    (receive ns, RobotMode, CurrentCommandId) per valid packet."""
+
+    def __init__(self, port: int):
+        from drivers.dobot.protocol import FEEDBACK_DTYPE
+
+        self._dtype = FEEDBACK_DTYPE
+        self.packets: list[tuple[int, int, int]] = []
+        self._sock = socket.create_connection(("127.0.0.1", port), timeout=2.0)
+        self._sock.settimeout(0.2)
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, daemon=True, name="packet-log")
+        self._thread.start()
+
+    def _run(self) -> None:
+        from drivers.dobot.protocol import TEST_VALUE
+
+        size, buffer = self._dtype.itemsize, b""
+        while not self._closed:
+            try:
+                data = self._sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            now = time.monotonic_ns()
+            buffer += data
+            while len(buffer) >= size:
+                record = np.frombuffer(buffer[:size], dtype=self._dtype, count=1)[0]
+                if int(record["MessageSize"]) != size or int(record["TestValue"]) != TEST_VALUE:
+                    buffer = buffer[1:]  # resynchronise
+                    continue
+                buffer = buffer[size:]
+                self.packets.append((now, int(record["RobotMode"]), int(record["CurrentCommandId"])))
+
+    def close(self) -> None:
+        self._closed = True
+        self._sock.close()
+        self._thread.join(1.0)
+
+
+def _servoj_targets(commands: list[str], arrivals: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(receive ns, targets rad) of the ServoJ commands the mock received, newest last: its command log (the
+    last 1000 commands) beside its receive stamps (appended together, so the newest of each line up)."""
+    targets = []
+    for command in commands:
+        if command[:7].lower() == "servoj(":
+            targets.append(np.radians([float(v) for v in command[7:].split(",")[:6]]))
+    n = min(len(targets), len(arrivals))
+    return np.asarray(arrivals[len(arrivals) - n :], dtype=np.int64), np.asarray(targets[len(targets) - n :])
+
+
+def _evidence_ns(case: FaultCase, cfg: Config, injected_ns: int, packets, servoj_ns: np.ndarray,
+                 silence_from_ns: int | None = None, exited_ns: int = 0) -> int:  # fmt: skip
+    """When the first evidence of the fault reached the app (see the module's docstring)."""
+    what = case.inject[0]
+    if silence_from_ns:  # a camera or the gripper: the last frame or status PDO the app received
+        return silence_from_ns
+    if exited_ns:  # a SIGKILL: the killed process's exit; a policy fault: its first chunk (a stall: requested)
+        return exited_ns
+    after = [p for p in packets if p[0] > injected_ns]
+    if what in ("set_queue_lag", "set_not_running"):  # defined by the lag limit: the packet that shows it
+        for t, _, current in after:  # queue ids are the count of motion commands received (a fresh mock)
+            if int(np.searchsorted(servoj_ns, t, side="right")) - current > cfg.safety.max_queue_lag:
+                return t
+        return injected_ns
+    if what in ("set_queue_full", "delay_replies"):  # the first refused / unanswered ServoJ
+        later = servoj_ns[servoj_ns > injected_ns]
+        return int(later[0]) if len(later) else injected_ns
+    if case.where == "mock" and case.evidence == "packet" and what not in ("drop_feedback", "drop_dashboard",
+                                                                            "reboot") and after:  # fmt: skip
+        return after[0][0]  # the first packet after the injection carries it
+    return injected_ns
+
+
 def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
     from app.control.kinematics import Nova2Kinematics
     from drivers.mock.controller import MockSettings
     from drivers.mock.process import MockProcess
 
     cfg = load_config(cfg_path)
+    period_ns = int(cfg.robot.servo_period_s * 1e9)
     out = workdir / case.name.replace(" ", "-").replace(",", "")
     out.mkdir(parents=True)
     with MockProcess(MockSettings(firmware=cfg.robot.firmware, initial_joints_rad=tuple(cfg.robot.home_joints_rad))) \
@@ -315,11 +477,17 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
                 str(mock.feedback_port), "--out", str(out)]  # fmt: skip
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=out,
                                 start_new_session=True)  # fmt: skip
+        packet_log = None
         try:
             deadline = time.monotonic() + 120
             while len(mock.call("arrivals", "servoj")) < INJECT_AT_S / cfg.robot.servo_period_s:
+                if case.where == "episode" and (out / "injected_ns").exists():
+                    break  # injected by the episode itself (its own clock): nothing more to wait for
                 if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"{case.name}: the episode did not start: {proc.communicate()[1][-500:]}")
+                    raise EpisodeDidNotStart(f"{case.name}: the episode ended before the injection: "
+                                             f"{' '.join(proc.communicate()).strip()[-500:]}")  # fmt: skip
+                if packet_log is None and mock.call("arrivals", "servoj"):
+                    packet_log = PacketLog(mock.feedback_port)
                 time.sleep(0.05)
             if case.where != "episode":
                 _inject_outside(case, mock, proc, out, cfg)
@@ -328,9 +496,12 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(10)
+            if packet_log is not None:
+                packet_log.close()
         injected_ns = int((out / "injected_ns").read_text()) if (out / "injected_ns").exists() else 0
         stops = mock.call("arrivals", "stop", injected_ns)
-        servoj_after = mock.call("arrivals", "servoj", injected_ns)
+        all_servoj_ns = np.asarray(mock.call("arrivals", "servoj"), dtype=np.int64)  # every one: ids count from 1
+        servoj_ns, targets = _servoj_targets(mock.call("snapshot", 1000)["commands"], all_servoj_ns.tolist())
         motion = mock.call("motion", injected_ns - int(0.05e9))
         alarms = mock.call("alarms")
     records = sorted(out.glob("episode-*.json"))
@@ -338,25 +509,47 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
     stop_started = (record or {}).get("controller", {}).get("stop_started_ns") or 0
     # Braking is judged from where the stop began (the app's detection; the injection when no record
     # says): until then a fault defined by silence legitimately keeps the planned motion going.
-    brake_from = max(stop_started, injected_ns)
+    exited = out / "evidence_ns"  # a SIGKILL: when the survivor could first see it; a policy fault: its chunk
+    exited_ns = int(exited.read_text()) if exited.exists() else 0
+    brake_from = max(stop_started, injected_ns, exited_ns)
     before = [m for m in motion if m[0] <= brake_from] or motion[:1]
-    q0, qd0 = np.asarray(before[-1][1]), np.abs(np.asarray(before[-1][2]))
+    q0, qd0 = np.asarray(before[-1][1]), np.asarray(before[-1][2])
     rest_ns = _rest_after(motion, brake_from)
     q_rest = np.asarray(next((m[1] for m in motion if rest_ns is not None and m[0] >= rest_ns), motion[-1][1]))
     braking_rad = np.abs(q_rest - q0)
+    # The commanded state at the stop's start: the first ServoJ of the stop (the command computed the tick
+    # before, which the braking plan starts from), or the last one sent when none followed.
+    k = int(np.searchsorted(servoj_ns, brake_from))
+    k = min(k, len(servoj_ns) - 1) if k < len(servoj_ns) and servoj_ns[k] - brake_from <= period_ns else k - 1
+    _, v0, a0 = commanded_state(targets, max(k, 0), cfg.robot.servo_period_s)
+    budget = _budget_s(cfg, case)
+    allowed = allowed_distance(cfg, v0, a0, qd0, 0.0 if stop_started else 2 * cfg.robot.servo_period_s)
     kin = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
     braking_mm = 1000.0 * float(np.linalg.norm(kin.fk(q_rest).translation - kin.fk(q0).translation))
-    budget = _budget_s(cfg, case)
-    allowed = _allowed_distance(cfg, qd0, 2 * cfg.robot.servo_period_s if stop_started else budget)
-    detected_ms = (stop_started - injected_ns) / 1e6 if stop_started and case.evidence != "none" else None
-    stop_delivered = bool(stops) and all(t <= stops[0] for t in servoj_after)
+    allowed_mm = 1000.0 * float(np.linalg.norm(kin.fk(q0 + np.sign(v0) * allowed).translation
+                                               - kin.fk(q0).translation))  # fmt: skip
+    # Detection on the mock's side: the first command of the stop it received (a braking ServoJ, or Stop()).
+    silence_from = out / "silence_from_ns"
+    evidence_ns = _evidence_ns(case, cfg, injected_ns, packet_log.packets if packet_log else [], all_servoj_ns,
+                               int(silence_from.read_text()) if silence_from.exists() else None,
+                               exited_ns)  # fmt: skip
+    detected_on, detected_ms = None, None
+    if stop_started and case.evidence != "none":
+        first = [int(t) for t in servoj_ns if t >= stop_started][:1] + [t for t in stops if t >= stop_started][:1]
+        seen = min(first) if first else None
+        detected_on = "mock" if seen is not None and seen - stop_started <= period_ns else "app"
+        detected_ms = ((seen if detected_on == "mock" else stop_started) - evidence_ns) / 1e6
+    stop_delivered = bool(stops) and all(t <= stops[0] for t in servoj_ns if t >= injected_ns)
     killed_main = case.where == "kill" and case.inject[0] == "main"
     row = {
-        "fault": case.name, "injected_at_s": INJECT_AT_S, "detected_ms": detected_ms,
+        "fault": case.name, "injected_at_s": INJECT_AT_S, "evidence_after_ms": (evidence_ns - injected_ns) / 1e6,
+        "detected_ms": detected_ms, "detected_on": detected_on, "budget_ms": 1e3 * budget,
         "at_rest_ms": (rest_ns - injected_ns) / 1e6 if rest_ns else None,
-        "speed_rad_s": float(qd0.max()), "braking_rad": float(braking_rad.max()), "braking_mm": braking_mm,
-        "allowed_rad": float(allowed.max()), "stop_delivered": stop_delivered,
-        "record_kept": record is not None, "recording_readable": _recording_readable(
+        "commanded_speed_rad_s": float(np.abs(v0).max()), "commanded_accel_rad_s2": float(np.abs(a0).max()),
+        "braking_rad": float(braking_rad.max()), "braking_mm": braking_mm,
+        "allowed_rad": float(allowed.max()), "allowed_mm": allowed_mm,
+        "braking_within": bool(np.all(braking_rad <= 1.1 * allowed + 1e-3)), "stop_delivered": stop_delivered,
+        "record_kept": None if not case.record else record is not None, "recording_readable": _recording_readable(
             sorted(out.glob("episode-*.rrd")), killed_main), "exit_code": proc.returncode,
         "message": (record or {}).get("stop_reason") or (stderr.strip().splitlines() or [""])[-1],
         "overspeed_alarms": len(alarms),
@@ -387,6 +580,26 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
         target = proc.pid if whom == "main" else children[0]
         (out / "injected_ns").write_text(now)
         os.kill(target, getattr(signal, sig))
+        if sig == "SIGKILL":  # the evidence a survivor can see: the kernel's exit of the killed one
+            (out / "evidence_ns").write_text(str(_exited_ns(target, children[0] if whom == "main" else None)))
+
+
+def _exited_ns(pid: int, child: int | None = None, within_s: float = 5.0) -> int:
+    """When ``pid`` (SIGKILLed) has exited as its survivor sees it: it is a zombie or gone, or ``child`` was
+    reparented (the controller's parent check). The kernel tears a large process's memory down first, which
+    on a loaded machine takes a while: no survivor can notice the death before this."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        try:
+            if child is not None:
+                if int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1]) != pid:
+                    break
+            elif Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                break
+        except (OSError, IndexError, ValueError):
+            break
+        time.sleep(0.0005)
+    return time.monotonic_ns()
 
 
 def _meets_target(case: FaultCase, row: dict, budget_s: float) -> bool:
@@ -396,21 +609,48 @@ def _meets_target(case: FaultCase, row: dict, budget_s: float) -> bool:
     if row["detected_ms"] is not None:
         ok &= row["detected_ms"] <= 1e3 * budget_s
     elif case.record:
-        ok = False
-    ok &= row["braking_rad"] <= 1.1 * row["allowed_rad"] + 1e-3
+        ok = False  # no record says when the stop began (n.a. only where the main process is gone)
+    ok &= row["braking_within"]
     if case.link_up:
         ok &= row["stop_delivered"]
     if case.record:
-        ok &= row["record_kept"] and row["recording_readable"] is True
-    else:
-        ok &= row["recording_readable"] in (True, None)
+        ok &= row["record_kept"] is True
+    ok &= row["recording_readable"] is True  # verify; after SIGKILL of the main process, stats
     return bool(ok)
+
+
+RETRIES_BEFORE_INJECTION = 1  # an episode that faulted before its fault was injected (a loaded machine) runs again
+
+
+class EpisodeDidNotStart(RuntimeError):
+    """The row's episode ended (or never streamed) before the fault could be injected."""
+
+
+ROW_KEYS = ("fault", "injected_at_s", "evidence_after_ms", "detected_ms", "detected_on", "budget_ms", "at_rest_ms",
+            "commanded_speed_rad_s", "commanded_accel_rad_s2", "braking_rad", "braking_mm", "allowed_rad", "allowed_mm",
+            "braking_within", "stop_delivered", "record_kept", "recording_readable", "exit_code", "message",
+            "overspeed_alarms", "meets_target")  # fmt: skip
 
 
 def run_fault_bench(cfg_path: Path, only: list[str] | None = None) -> dict:
     cases = [c for c in FAULTS if not only or c.name in only]
     with tempfile.TemporaryDirectory(prefix="nova-uad-faults-") as work:
-        rows = [run_case(cfg_path, case, Path(work)) for case in cases]
+        rows = []
+        for case in cases:
+            for attempt in range(RETRIES_BEFORE_INJECTION + 1):
+                try:
+                    row = run_case(cfg_path, case, Path(work) / str(attempt))
+                except EpisodeDidNotStart as exc:  # faulted before the injection: says so, and runs it again
+                    row = dict.fromkeys(ROW_KEYS) | {"fault": case.name, "message": f"bench: {exc}"[:300],
+                                                     "meets_target": False}  # fmt: skip
+                    continue
+                except Exception as exc:  # one row that could not run does not end the bench
+                    row = dict.fromkeys(ROW_KEYS) | {"fault": case.name, "message": f"bench: {exc}"[:300],
+                                                     "meets_target": False}  # fmt: skip
+                if attempt:
+                    row["message"] = f"(run {attempt + 1}: the first faulted before the injection) {row['message']}"
+                break
+            rows.append(row)
     return {"rows": rows}
 
 
@@ -438,17 +678,24 @@ def main_fault_bench(args, cfg_path: Path) -> int:
         return 0
     print(f"bench faults: {len(result['rows'])} faults, injected {INJECT_AT_S} s into an episode sweeping joint 1 at "
           f"{SWEEP_SPEED_FRACTION:.0%} of its velocity limit")  # fmt: skip
-    print(f"{'fault':<32}{'detect ms':>10}{'rest ms':>9}{'brake rad':>10}{'allowed':>9}{'mm':>7}{'Stop()':>7}"
-          f"{'record':>7}{'rrd':>5}{'exit':>5}{'ok':>4}  message")  # fmt: skip
+    print(f"{'fault':<30}{'detect ms':>10}{'budget':>7}{'rest ms':>8}{'brake rad':>10}{'allowed':>8}{'mm':>7}"
+          f"{'allowed':>8}{'Stop()':>7}{'record':>7}{'rrd':>4}{'exit':>5}{'ok':>3}  message")  # fmt: skip
     for r in result["rows"]:
-        print(f"{r['fault']:<32}{_fmt(r['detected_ms'], '.1f'):>10}{_fmt(r['at_rest_ms'], '.0f'):>9}"
-              f"{r['braking_rad']:>10.3f}{r['allowed_rad']:>9.3f}{r['braking_mm']:>7.1f}"
-              f"{_fmt(r['stop_delivered'], ''):>7}{_fmt(r['record_kept'], ''):>7}{_fmt(r['recording_readable'], ''):>5}"
-              f"{r['exit_code']:>5}{_fmt(r['meets_target'], ''):>4}  {r['message'][:90]}")  # fmt: skip
+        detect = _fmt(r["detected_ms"], ".1f") + ("*" if r["detected_on"] == "app" else "")
+        print(f"{r['fault'][:29]:<30}{detect:>10}{_fmt(r['budget_ms'], '.0f'):>7}{_fmt(r['at_rest_ms'], '.0f'):>8}"
+              f"{_fmt(r['braking_rad'], '.3f'):>10}{_fmt(r['allowed_rad'], '.3f'):>8}{_fmt(r['braking_mm'], '.1f'):>7}"
+              f"{_fmt(r['allowed_mm'], '.1f'):>8}{_fmt(r['stop_delivered'], ''):>7}{_fmt(r['record_kept'], ''):>7}"
+              f"{_fmt(r['recording_readable'], ''):>4}{_fmt(r['exit_code'], ''):>5}{_fmt(r['meets_target'], ''):>3}  "
+              f"{r['message'][:80]}")  # fmt: skip
     met = sum(r["meets_target"] for r in result["rows"])
-    print(f"targets met: {met} of {len(result['rows'])} (detection within 2 servo periods of the evidence, or the "
-          "timeout + 2 periods for silence; at rest within the allowed braking distance; Stop() whenever a link is "
-          "up; records kept and recordings readable; no overspeed alarm)")  # fmt: skip
+    print(f"targets met: {met} of {len(result['rows'])}: detection (from the first evidence reaching the app to the "
+          "first command of the stop the mock received; * the controller's own stamp, no command reached the mock "
+          "within a servo period) within the budget: 2 servo periods for a fault seen in a packet, reply or signal, "
+          "the configured timeout + 2 periods for one defined by silence; each joint at rest within the allowed "
+          "braking (time-optimal jerk-limited stop from the commanded velocity and acceleration at the stop's start, "
+          "plus the arm's lag behind its command); Stop() whenever a link is up; records kept (- n.a.: the main "
+          "process was killed) and recordings readable (rrd verify; rrd stats after SIGKILL); no overspeed "
+          "alarm")  # fmt: skip
     return 0
 
 
@@ -464,6 +711,8 @@ def _episode_main(argv: list[str]) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, raise_stop_signal)
+    # Ctrl-C as in a terminal, however the bench was started (a background job inherits SIGINT ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from app.errors import StopSignal
 
     try:

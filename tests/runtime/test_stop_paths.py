@@ -308,3 +308,35 @@ def test_a_gripper_that_falls_silent_during_a_set_point_is_reported_at_its_timeo
     silent_s = (reported_ns - last_status_ns) / 1e9
     # the timeout + 2 servo periods from the last status, not the acknowledge wait's own timeout after it began
     assert silent_s <= 0.3 + 2 * 0.008, (silent_s, worker.error)
+
+
+# ---------------------------------------------------------------- the fault bench's own model
+
+
+def test_the_allowed_stop_is_the_time_optimal_jerk_limited_one():
+    from ruckig import ControlInterface, InputParameter, Ruckig, Trajectory
+
+    from app.runtime.fault_bench import stop_distance
+
+    cases = [(1.0, 0.0), (1.0, 3.0), (1.0, -3.0), (0.1, -4.0), (0.2, 2.0), (-1.2, 1.0), (0.0, 0.0), (-0.015, 3.98),
+             (0.126, 4.0), (0.0, -2.0)]  # fmt: skip
+    for v0, a0 in cases:
+        inp = InputParameter(1)
+        inp.control_interface = ControlInterface.Velocity
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [v0], [a0]
+        inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.57], [4.0], [40.0]
+        trajectory = Trajectory(1)
+        Ruckig(1).calculate(inp, trajectory)
+        extremum = trajectory.position_extrema[0]
+        expected = max(abs(extremum.max), abs(extremum.min))  # either way: a reversal overshoots zero speed
+        assert float(stop_distance(v0, a0, 4.0, 40.0)[0]) == pytest.approx(expected, abs=1e-5), (v0, a0)
+    # accelerating when the stop begins needs more room than the same speed at zero acceleration
+    assert stop_distance(1.0, 3.0, 4.0, 40.0)[0] > stop_distance(1.0, 0.0, 4.0, 40.0)[0]
+
+
+def test_the_readme_fault_table_is_the_generated_one():
+    from app.runtime.fault_bench import markdown_table
+
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    assert markdown_table() in readme
