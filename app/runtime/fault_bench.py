@@ -668,6 +668,32 @@ def _fmt(value, spec: str) -> str:
     return format(value, spec)
 
 
+def format_table(result: dict) -> str:
+    """The rows as the bench prints them, with the targets under them."""
+    lines = [f"bench faults: {len(result['rows'])} faults, injected {INJECT_AT_S} s into an episode sweeping joint 1 "
+             f"at {SWEEP_SPEED_FRACTION:.0%} of its velocity limit",
+             f"{'fault':<30}{'detect ms':>10}{'budget':>7}{'rest ms':>8}{'brake rad':>10}{'allowed':>8}{'mm':>7}"
+             f"{'allowed':>8}{'Stop()':>7}{'record':>7}{'rrd':>4}{'exit':>5}{'ok':>3}  message"]  # fmt: skip
+    for r in result["rows"]:
+        detect = _fmt(r["detected_ms"], ".1f") + ("*" if r["detected_on"] == "app" else "")
+        lines.append(f"{r['fault'][:29]:<30}{detect:>10}{_fmt(r['budget_ms'], '.0f'):>7}"
+                     f"{_fmt(r['at_rest_ms'], '.0f'):>8}{_fmt(r['braking_rad'], '.3f'):>10}"
+                     f"{_fmt(r['allowed_rad'], '.3f'):>8}{_fmt(r['braking_mm'], '.1f'):>7}"
+                     f"{_fmt(r['allowed_mm'], '.1f'):>8}{_fmt(r['stop_delivered'], ''):>7}"
+                     f"{_fmt(r['record_kept'], ''):>7}{_fmt(r['recording_readable'], ''):>4}"
+                     f"{_fmt(r['exit_code'], ''):>5}{_fmt(r['meets_target'], ''):>3}  {r['message'][:80]}")  # fmt: skip
+    met = sum(r["meets_target"] for r in result["rows"])
+    lines.append(f"targets met: {met} of {len(result['rows'])}: detection (from the first evidence reaching the app "
+                 "to the first command of the stop the mock received; * the controller's own stamp, no command reached "
+                 "the mock within a servo period) within the budget: 2 servo periods for a fault seen in a packet, "
+                 "reply or signal, the configured timeout + 2 periods for one defined by silence; each joint at rest "
+                 "within the allowed braking (time-optimal jerk-limited stop from the commanded velocity and "
+                 "acceleration at the stop's start, plus the arm's lag behind its command); Stop() whenever a link is "
+                 "up; records kept (- n.a.: the main process was killed) and recordings readable (rrd verify; rrd "
+                 "stats after SIGKILL); no overspeed alarm")  # fmt: skip
+    return "\n".join(lines)
+
+
 def main_fault_bench(args, cfg_path: Path) -> int:
     if args.markdown:
         print(markdown_table())
@@ -676,26 +702,7 @@ def main_fault_bench(args, cfg_path: Path) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"bench faults: {len(result['rows'])} faults, injected {INJECT_AT_S} s into an episode sweeping joint 1 at "
-          f"{SWEEP_SPEED_FRACTION:.0%} of its velocity limit")  # fmt: skip
-    print(f"{'fault':<30}{'detect ms':>10}{'budget':>7}{'rest ms':>8}{'brake rad':>10}{'allowed':>8}{'mm':>7}"
-          f"{'allowed':>8}{'Stop()':>7}{'record':>7}{'rrd':>4}{'exit':>5}{'ok':>3}  message")  # fmt: skip
-    for r in result["rows"]:
-        detect = _fmt(r["detected_ms"], ".1f") + ("*" if r["detected_on"] == "app" else "")
-        print(f"{r['fault'][:29]:<30}{detect:>10}{_fmt(r['budget_ms'], '.0f'):>7}{_fmt(r['at_rest_ms'], '.0f'):>8}"
-              f"{_fmt(r['braking_rad'], '.3f'):>10}{_fmt(r['allowed_rad'], '.3f'):>8}{_fmt(r['braking_mm'], '.1f'):>7}"
-              f"{_fmt(r['allowed_mm'], '.1f'):>8}{_fmt(r['stop_delivered'], ''):>7}{_fmt(r['record_kept'], ''):>7}"
-              f"{_fmt(r['recording_readable'], ''):>4}{_fmt(r['exit_code'], ''):>5}{_fmt(r['meets_target'], ''):>3}  "
-              f"{r['message'][:80]}")  # fmt: skip
-    met = sum(r["meets_target"] for r in result["rows"])
-    print(f"targets met: {met} of {len(result['rows'])}: detection (from the first evidence reaching the app to the "
-          "first command of the stop the mock received; * the controller's own stamp, no command reached the mock "
-          "within a servo period) within the budget: 2 servo periods for a fault seen in a packet, reply or signal, "
-          "the configured timeout + 2 periods for one defined by silence; each joint at rest within the allowed "
-          "braking (time-optimal jerk-limited stop from the commanded velocity and acceleration at the stop's start, "
-          "plus the arm's lag behind its command); Stop() whenever a link is up; records kept (- n.a.: the main "
-          "process was killed) and recordings readable (rrd verify; rrd stats after SIGKILL); no overspeed "
-          "alarm")  # fmt: skip
+    print(format_table(result))
     return 0
 
 
