@@ -19,7 +19,8 @@ main or the controller process). Then, per row:
   had exited as the survivor sees it (a zombie, or the controller reparented; the kernel frees a large
   process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
   unreachable or out-of-box target, a failing inference), the release of the first chunk carrying it
-  (a stalled one: its request); otherwise the injection. Where
+  (a stalled one: its request); for a hung controller process, its last ServoJ the mock received;
+  otherwise the injection. Where
   no command of the stop reached the mock within a servo period of the app's decision (the link was
   down or blocked), the controller process's own stamp of its decision is shown, marked ``*``;
 - arm at rest after: from the injection to the first moment the mock's own joints stay below
@@ -354,8 +355,8 @@ def _budget_s(cfg: Config, case: FaultCase) -> float:
     timeout = cfg
     for part in case.timeout_key.split("."):
         timeout = getattr(timeout, part)
-    if case.timeout_key == "controller.stall_periods":
-        timeout *= cfg.robot.servo_period_s
+    if case.timeout_key == "controller.stall_periods":  # the watcher's limit: a tick may wait out its ServoJ reply
+        timeout = timeout * cfg.robot.servo_period_s + cfg.robot.servoj_reply_timeout_s
     return timeout + two_periods
 
 
@@ -439,11 +440,14 @@ def _servoj_targets(commands: list[str], arrivals: list[int]) -> tuple[np.ndarra
 
 
 def _evidence_ns(case: FaultCase, cfg: Config, injected_ns: int, packets, servoj_ns: np.ndarray,
-                 silence_from_ns: int | None = None, exited_ns: int = 0) -> int:  # fmt: skip
+                 silence_from_ns: int | None = None, exited_ns: int = 0, stop_started_ns: int = 0) -> int:  # fmt: skip
     """When the first evidence of the fault reached the app (see the module's docstring)."""
     what = case.inject[0]
     if silence_from_ns:  # a camera or the gripper: the last frame or status PDO the app received
         return silence_from_ns
+    if case.inject == ("controller", "SIGSTOP"):  # a hung controller: its last ServoJ (then its heartbeat) went out
+        before = servoj_ns[servoj_ns <= max(stop_started_ns, injected_ns)]
+        return int(before[-1]) if len(before) else injected_ns
     if exited_ns:  # a SIGKILL: the killed process's exit; a policy fault: its first chunk (a stall: requested)
         return exited_ns
     after = [p for p in packets if p[0] > injected_ns]
@@ -532,7 +536,7 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
     silence_from = out / "silence_from_ns"
     evidence_ns = _evidence_ns(case, cfg, injected_ns, packet_log.packets if packet_log else [], all_servoj_ns,
                                int(silence_from.read_text()) if silence_from.exists() else None,
-                               exited_ns)  # fmt: skip
+                               exited_ns, stop_started)  # fmt: skip
     detected_on, detected_ms = None, None
     if stop_started and case.evidence != "none":
         first = [int(t) for t in servoj_ns if t >= stop_started][:1] + [t for t in stops if t >= stop_started][:1]
