@@ -260,8 +260,8 @@ def run_fault_episode(args) -> int:
 
     if case.where == "episode":
         threading.Timer(INJECT_AT_S, inject).start()
-    try:
-        result = runner.run(EPISODE_S)
+    try:  # long enough for a fault defined by silence to be seen (inference_stall_s may exceed EPISODE_S)
+        result = runner.run(max(EPISODE_S, INJECT_AT_S + _budget_s(cfg, case) + 1.0))
     finally:
         engine.close()
         hw.close()
@@ -449,7 +449,9 @@ def _evidence_ns(case: FaultCase, cfg: Config, injected_ns: int, packets, servoj
         before = servoj_ns[servoj_ns <= max(stop_started_ns, injected_ns)]
         return int(before[-1]) if len(before) else injected_ns
     if exited_ns:  # a SIGKILL: the killed process's exit; a policy fault: its first chunk (a stall: requested)
-        return exited_ns
+        # a survivor that saw the death (its file descriptors close before the kernel makes it a zombie)
+        # proves it was visible by then
+        return min(exited_ns, stop_started_ns) if case.where == "kill" and stop_started_ns else exited_ns
     after = [p for p in packets if p[0] > injected_ns]
     if what in ("set_queue_lag", "set_not_running"):  # defined by the lag limit: the packet that shows it
         for t, _, current in after:  # queue ids are the count of motion commands received (a fresh mock)
@@ -586,6 +588,10 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
         os.kill(target, getattr(signal, sig))
         if sig == "SIGKILL":  # the evidence a survivor can see: the kernel's exit of the killed one
             (out / "evidence_ns").write_text(str(_exited_ns(target, children[0] if whom == "main" else None)))
+        if whom == "main":  # the orphaned controller brakes, sends Stop() and exits: judge the arm after that
+            deadline = time.monotonic() + 10.0
+            while Path(f"/proc/{children[0]}").exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
 
 
 def _exited_ns(pid: int, child: int | None = None, within_s: float = 5.0) -> int:
@@ -610,6 +616,7 @@ def _meets_target(case: FaultCase, row: dict, budget_s: float) -> bool:
     if case.evidence == "none":
         return row["exit_code"] == 0 and row["overspeed_alarms"] == 0
     ok = row["overspeed_alarms"] == 0 and row["at_rest_ms"] is not None
+    ok &= not row["message"].startswith("time limit")  # the episode ended before the fault was seen
     if row["detected_ms"] is not None:
         ok &= row["detected_ms"] <= 1e3 * budget_s
     elif case.record:
