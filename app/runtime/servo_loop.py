@@ -116,9 +116,11 @@ class ServoLoop:
         self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
         self.heartbeat = None  # called while the controlled stop waits (the controller process's liveness)
         self.streaming_ended = None  # called before Stop() is delivered: nothing is streamed from here on
+        self.poll_stop = None  # called first thing every tick: a stop asked for elsewhere takes effect this tick
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
         self._cut_braking = threading.Event()
+        self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
         self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
@@ -172,6 +174,9 @@ class ServoLoop:
         state = self.arm.state()  # raises on stale or lost feedback
         reason = controller_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
         if reason:
+            # The arm is not where its command is (pushed, blocked): braking along the plan would drag it back
+            # to the command at the controller's speed; Stop() where it is instead.
+            self._stop_in_place = reason.startswith("tracking error")
             raise Fault(reason)
         if self.gripper is not None and self.gripper.error:
             raise Fault(self.gripper.error)
@@ -295,6 +300,8 @@ class ServoLoop:
                 now_ns = time.monotonic_ns()
                 consecutive_overruns = self._count_overrun(now_ns, consecutive_overruns)
                 self.tick_ns.append(now_ns)
+                if self.poll_stop is not None:
+                    self.poll_stop()
                 with self._lock:
                     request = self._stop_request
                 if request is not None:
@@ -372,6 +379,8 @@ class ServoLoop:
         self.stopped_at_rest = self._measured_at_rest()
 
     def _brake(self) -> None:
+        if self._stop_in_place:
+            return
         self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
         deadline = time.monotonic() + BRAKE_TIMEOUT_S
         next_tick = time.monotonic()

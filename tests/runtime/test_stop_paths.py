@@ -210,3 +210,133 @@ def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_
         assert proc.returncode == 0 and "operator stop (Ctrl-C)" in record["stop_reason"]
     else:
         assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
+
+
+# ---------------------------------------------------------------- silence watched continuously
+
+
+class _VanishingCamera:
+    """A camera at ~100 fps that stops delivering once ``gone`` is set (each read times out)."""
+
+    def __init__(self):
+        self.gone = False
+        self.last_ns = 0
+
+    def connect(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+    def async_read(self, timeout_ms=200):
+        time.sleep(0.01)
+        if self.gone:
+            time.sleep(timeout_ms / 1000)
+            raise TimeoutError("no frame")
+        self.last_ns = time.monotonic_ns()
+        return np.zeros((4, 4, 3), dtype=np.uint8)
+
+
+def test_a_camera_that_vanishes_is_reported_at_its_timeout_not_at_the_next_observation():
+    from drivers.cameras.stream import CameraStream, CameraWatchdog
+
+    camera = _VanishingCamera()
+    stream = CameraStream("front", camera, stale_after_s=0.3).start()
+    fired = []
+    watchdog = CameraWatchdog([stream], lambda reason: fired.append((time.monotonic_ns(), reason))).start()
+    try:
+        time.sleep(0.5)
+        assert not fired  # delivering: nothing to report
+        camera.gone = True
+        deadline = time.monotonic() + 2.0
+        while not fired and time.monotonic() < deadline:
+            time.sleep(0.005)
+    finally:
+        watchdog.stop()
+        stream.stop()
+    assert fired and "camera front: no new frame" in fired[0][1]
+    after_last_frame = (fired[0][0] - camera.last_ns) / 1e9
+    assert 0.3 <= after_last_frame <= 0.3 + 2 * 0.008, after_last_frame  # the timeout + 2 servo periods
+
+
+def test_a_camera_that_vanishes_mid_episode_stops_the_arm_at_its_timeout(tmp_path):
+    cfg = sim_cfg(**{"safety.camera_stale_s": 0.5})
+    streams = []
+
+    def vanish(world, hw, runner):
+        streams.append(hw.cameras["front"])
+        hw.cameras["front"].camera.stalled = True
+
+    result, snapshot = run_episode(tmp_path, cfg, seconds=6.0, fault=vanish)
+    assert_stopped(result, snapshot, "camera front: no new frame")
+    # from the last frame (a read already under way when the camera vanished may still deliver one)
+    detected_s = (result.controller["stop_started_ns"] - streams[0].last_frame_ns) / 1e9
+    assert 0.5 <= detected_s <= 0.5 + 2 * cfg.robot.servo_period_s, detected_s  # was up to a chunk later
+
+
+def test_a_gripper_that_falls_silent_during_a_set_point_is_reported_at_its_timeout():
+    import dataclasses
+    import uuid
+
+    from app.config import load_config
+    from app.runtime.gripper_worker import GripperWorker
+    from drivers.gripper.cia402 import Cia402Gripper
+    from drivers.mock.gripper import MockCia402Gripper
+
+    cfg = dataclasses.replace(load_config(CONFIG_DIR / "sim.yaml").gripper, reply_timeout_s=0.3,
+                              can_channel=f"test-{uuid.uuid4().hex[:8]}")  # fmt: skip
+    with MockCia402Gripper(cfg.can_channel, cfg.node_id, cfg.eds_path()) as node:
+        gripper = Cia402Gripper(cfg)
+        try:
+            gripper.enable()
+            worker = GripperWorker(gripper, gripper.status().position).start()
+            try:
+                time.sleep(0.1)
+                node.silent = True
+                last_status_ns = gripper.status().received_ns  # the last one before the silence
+                time.sleep(0.2)  # still within the timeout: the next set-point waits for its acknowledge
+                worker.set_target(0.2)
+                deadline = time.monotonic() + 2.0
+                while worker.error is None and time.monotonic() < deadline:
+                    time.sleep(0.002)
+                reported_ns = time.monotonic_ns()
+            finally:
+                worker.stop()
+        finally:
+            gripper.close()
+    assert worker.error is not None and "no status PDO" in worker.error, worker.error
+    silent_s = (reported_ns - last_status_ns) / 1e9
+    # the timeout + 2 servo periods from the last status, not the acknowledge wait's own timeout after it began
+    assert silent_s <= 0.3 + 2 * 0.008, (silent_s, worker.error)
+
+
+# ---------------------------------------------------------------- the fault bench's own model
+
+
+def test_the_allowed_stop_is_the_time_optimal_jerk_limited_one():
+    from ruckig import ControlInterface, InputParameter, Ruckig, Trajectory
+
+    from app.runtime.fault_bench import stop_distance
+
+    cases = [(1.0, 0.0), (1.0, 3.0), (1.0, -3.0), (0.1, -4.0), (0.2, 2.0), (-1.2, 1.0), (0.0, 0.0), (-0.015, 3.98),
+             (0.126, 4.0), (0.0, -2.0)]  # fmt: skip
+    for v0, a0 in cases:
+        inp = InputParameter(1)
+        inp.control_interface = ControlInterface.Velocity
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [v0], [a0]
+        inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.57], [4.0], [40.0]
+        trajectory = Trajectory(1)
+        Ruckig(1).calculate(inp, trajectory)
+        extremum = trajectory.position_extrema[0]
+        expected = max(abs(extremum.max), abs(extremum.min))  # either way: a reversal overshoots zero speed
+        assert float(stop_distance(v0, a0, 4.0, 40.0)[0]) == pytest.approx(expected, abs=1e-5), (v0, a0)
+    # accelerating when the stop begins needs more room than the same speed at zero acceleration
+    assert stop_distance(1.0, 3.0, 4.0, 40.0)[0] > stop_distance(1.0, 0.0, 4.0, 40.0)[0]
+
+
+def test_the_readme_fault_table_is_the_generated_one():
+    from app.runtime.fault_bench import markdown_table
+
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    assert markdown_table() in readme
