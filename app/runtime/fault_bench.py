@@ -172,12 +172,14 @@ def _sweep_engine(cfg: Config, case: FaultCase):
     # 80% of joint 1's limit, or of the tool-speed limit at the tool's distance from joint 1's axis
     # (at the home pose the tool-speed limit is the stricter one).
     from app.control.kinematics import Nova2Kinematics
+    from app.control.safety import SafetyLimits
     from app.policy.engine import EngineSettings
     from app.runtime.sleeping_engine import SleepingEngine
 
     tool = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad).fk(np.asarray(cfg.robot.home_joints_rad))
     radius = max(float(np.hypot(*tool.translation[:2])), 1e-3)
-    speed = SWEEP_SPEED_FRACTION * min(cfg.robot.max_velocity_rad_s[0], cfg.safety.max_tool_speed_m_s / radius)
+    lim = SafetyLimits.from_config(cfg)
+    speed = SWEEP_SPEED_FRACTION * min(lim.max_velocity_rad_s[0], lim.max_tool_speed_m_s / radius)
     t_act = 1.0 / cfg.policy.action_rate_hz
     fail = {"nan": False, "fails": False, "stalls": False, "ik": False, "box": False}
 
@@ -338,13 +340,14 @@ def allowed_distance(cfg: Config, v0: np.ndarray, a0: np.ndarray, measured_speed
     one, where the arm still moves faster: a reversal of the command reaches it that lag later), ``extra_s`` more
     of motion at that speed (a stop whose start is not known: the detection budget), then the time-optimal
     jerk-limited stop."""
-    r = cfg.robot
-    scale = float(getattr(cfg.safety, "speed_scale", 1.0))  # the streamer's limits, where the config scales them
-    a_max, j_max = np.asarray(r.max_acceleration_rad_s2) * scale, np.asarray(r.max_jerk_rad_s3) * scale
+    from app.control.safety import SafetyLimits
+
+    lim = SafetyLimits.from_config(cfg)  # the streamer's limits (safety.speed_scale applied)
+    a_max, j_max = lim.max_acceleration_rad_s2, lim.max_jerk_rad_s3
     v, a = np.abs(v0), np.where(v0 >= 0, a0, -a0)  # in the direction of motion
     ahead = v * extra_s + np.maximum(a, 0) * extra_s**2 / 2
-    v_then = np.minimum(v + np.maximum(a, 0) * extra_s, np.asarray(r.max_velocity_rad_s) * scale)
-    lag = np.maximum(v_then, np.abs(measured_speed)) * (MOCK_LAG_S + 2 * r.servo_period_s)
+    v_then = np.minimum(v + np.maximum(a, 0) * extra_s, lim.max_velocity_rad_s)
+    lag = np.maximum(v_then, np.abs(measured_speed)) * (MOCK_LAG_S + 2 * cfg.robot.servo_period_s)
     return ahead + lag + stop_distance(v_then, a, a_max, j_max)
 
 
