@@ -10,6 +10,7 @@ from app.config import CONFIG_DIR, load_config
 from drivers.dobot import protocol as p
 from drivers.dobot.feedback import FeedbackClient
 from drivers.mock.controller import HandScript, MockController, MockSettings
+from tests.drivers.test_driver_mock import wait_until
 
 HOME = np.array([0.0, 0.0, -np.pi / 2, 0.0, np.pi / 2, 0.0])
 SCRIPT = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=1.0, delay_s=0.2,
@@ -21,15 +22,6 @@ def tool(q):
     from app.control.kinematics import Nova2Kinematics
 
     return Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad).fk(np.asarray(q))
-
-
-def wait_until(predicate, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def test_the_hand_moves_the_tool_in_drag_mode_and_presses_the_jaw_button_seen_by_two_feedback_clients():

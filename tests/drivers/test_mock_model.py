@@ -16,18 +16,10 @@ from drivers.dobot import protocol as p
 from drivers.mock import nova2_model
 from drivers.mock.controller import OVERSPEED_ALARM
 from tests.drivers.conftest import robot_cfg
+from tests.drivers.test_driver_mock import wait_until
 
 MOCK_DIR = Path(nova2_model.__file__).parent
 HOME = np.array([0.0, 0.0, -np.pi / 2, 0.0, np.pi / 2, 0.0])
-
-
-def wait_until(predicate, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def test_the_mock_imports_nothing_of_the_app_but_the_packet_layout():
