@@ -63,6 +63,22 @@ class ActionConverter:
             return self._delta(action)
         return None
 
+    def tool_targets(self, actions: np.ndarray, q_reference: np.ndarray) -> np.ndarray:
+        """Where the actions of a chunk, in order from its first, put the tool (base frame, [n, 3]), from the
+        chunk reference ``q_reference``: without IK for pose actions, by FK for joint actions. Nothing of this
+        converter's own state changes."""
+        scratch = ActionConverter(self.representation, self.layout, self.frame, self.kinematics)
+        scratch.start_chunk(q_reference)
+        out = []
+        for action in np.asarray(actions, dtype=float):
+            pose = scratch.target_pose(action)
+            if pose is None:  # joint actions
+                out.append(self.kinematics.fk(scratch.convert(action).q).translation)
+            else:
+                scratch._previous_pose = pose  # incremental actions build on the previous target
+                out.append(pose.translation)
+        return np.array(out).reshape(-1, 3)
+
     def convert(self, action: np.ndarray, commit: bool = True) -> JointTarget:
         """One action of the current chunk, in order, to a joint target (raises IKError if unreachable).
 

@@ -197,10 +197,10 @@ def _sweep_engine(cfg: Config, case: FaultCase):
                 actions[:, 0] = sign * speed * t_act * np.minimum(steps, p.executed_actions)
             else:
                 actions[:, 0] = sign * 0.001 * steps
-                if fail["ik"]:
-                    actions[:, 0] = 1.5  # 1.5 m away: out of reach
+                if fail["ik"]:  # inside the sim's box, 1.2 m from the shoulder: out of reach
+                    actions[:, :3] = [0.34, 0.8, 0.48]
                 if fail["box"]:
-                    actions[:, 2] = -0.02 * steps  # down through the table plane, out of the box
+                    actions[:, 2] = -0.05 * steps  # the executed actions go down through the box floor
             if fail["nan"]:
                 actions[:, 0] = np.nan
             actions[:, -1] = 0.5 + 0.4 * sign

@@ -84,6 +84,7 @@ class ActiveChunk:
     request_ns: int
     index: int  # next action to execute
     end: int  # one past the last action to execute
+    checked: int = 0  # actions whose targets were checked against the workspace box
 
 
 class ServoLoop:
@@ -183,6 +184,30 @@ class ServoLoop:
         if self.recorder is not None and self.recorder.error:
             raise Fault(f"disk: {self.recorder.error}")
         return state
+
+    def _check_released_targets(self) -> None:
+        """Actions released since the last tick, of the executing and the next chunk, whose target puts the tool
+        outside the workspace box end the episode now, before any of them executes (the braking margin would
+        only stop the arm when it gets there)."""
+        with self._lock:
+            chunks = [c for c in (self._current, self._next) if c is not None]
+        for chunk in chunks:
+            actions, error = chunk.handle.snapshot()
+            if error or actions is None:
+                continue
+            upto = min(len(actions), chunk.end)
+            if upto <= chunk.checked:
+                continue
+            targets = self.motion.converter.tool_targets(actions[:upto], chunk.q_reference)
+            lim = self.motion.limits
+            outside = np.any((targets < lim.workspace_min_m) | (targets > lim.workspace_max_m), axis=1)
+            outside[: chunk.checked] = False
+            if outside.any():
+                i = int(np.argmax(outside))
+                raise SafetyViolation(f"chunk {chunk.handle.chunk_id} action {i}: target tool position "
+                                      f"{np.round(targets[i], 4).tolist()} m outside the workspace box: "
+                                      "refused before it executes")  # fmt: skip
+            chunk.checked = upto
 
     def _next_action(self, now_ns: int, due_ns: int) -> bool:
         """Start the next action if one is due (since ``due_ns``; 0: since its chunk's request) and
@@ -308,6 +333,7 @@ class ServoLoop:
                     self.stop_reason, self.faulted = request
                     break
                 state = self._check_watchdogs()
+                self._check_released_targets()
                 sent, self._pending = self._pending, None
                 self._send(sent)
                 self._last_sent = sent

@@ -131,10 +131,10 @@ def test_an_action_below_the_box_floor_ends_in_stop_before_it_and_refuses_furthe
     box_min_z = robot.deployment.safety.workspace_box_m[0][2]
     send_for(robot, pose_action(obs, dz=box_min_z - obs["z_m"] - 0.05), 10.0)  # 5 cm below the box floor
     time.sleep(0.2)
-    # stopped where braking still ends above the floor (the flange keeps its clearance above the table first)
-    assert "braking from here" in (robot.stop_reason or ""), robot.stop_reason
+    # refused when it arrives, before the arm moves towards it
+    assert "outside the workspace box: refused before it executes" in (robot.stop_reason or ""), robot.stop_reason
     assert controller.arrivals("stop"), "Stop() never reached the controller"
-    with pytest.raises(StreamStopped, match="braking from here"):
+    with pytest.raises(StreamStopped, match="workspace box"):
         robot.send_action(pose_action(obs))
     for t in servoj_targets(controller):
         q = np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]])
@@ -175,3 +175,19 @@ def test_the_arm_stops_at_the_last_action_sent_not_past_it(robot, controller):
     rest = tool_of(controller.snapshot()["q"])
     assert rest == pytest.approx([obs["x_m"] + 0.035, obs["y_m"], obs["z_m"]], abs=1e-3)
     assert controller.snapshot()["speed_rad_s"] < 1e-3
+
+
+def test_a_path_towards_the_table_stops_early_enough_that_the_flange_keeps_its_clearance(robot, controller):
+    """Each target inside the box, the path going down towards the table: the braking margin stops the arm
+    where its stop still ends with the flange 5 cm above the table (the sim's tool point is the flange)."""
+    obs = robot.get_observation()
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    for i in range(1, 200):  # 0.1 m/s down, to 2 cm above the box floor at z = 0
+        try:
+            robot.send_action(pose_action(obs, dz=-min(0.005 * i, obs["z_m"] - 0.02)))
+        except StreamStopped:
+            break
+        time.sleep(period)
+    assert "braking from here: flange" in (robot.stop_reason or ""), robot.stop_reason
+    assert controller.arrivals("stop")
+    assert tool_of(controller.snapshot()["q"])[2] >= 0.05 - 1e-4

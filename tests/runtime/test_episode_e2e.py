@@ -180,7 +180,8 @@ def test_failing_or_stalled_inference_stops_the_arm(tmp_path, stall):
 def test_ik_failure_and_safety_violation_stop_the_arm(tmp_path, monkeypatch):
     huge = lambda self, chunk_id: np.tile([1.5, 0, 0, 0, 0, 0, 0.5], (self.cfg.policy.chunk_size, 1))  # noqa: E731
     monkeypatch.setattr(SleepingEngine, "_chunk", huge)
-    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=4.0)
+    everywhere = {"safety.workspace_box_m": "[[-3, -3, -3], [3, 3, 3]]"}  # out of reach, not out of the box
+    result, snapshot = run_episode(tmp_path, sim_cfg(**everywhere), seconds=4.0)
     assert_stopped(result, snapshot, "IKError")
 
     monkeypatch.undo()
@@ -191,8 +192,8 @@ def test_ik_failure_and_safety_violation_stop_the_arm(tmp_path, monkeypatch):
         [float(v) for v in home + 0.004],
     ]  # SleepingEngine moves 1 mm per action: leaves it soon
     result, snapshot = run_episode(tmp_path, sim_cfg(**{"safety.workspace_box_m": str(box)}), seconds=4.0)
-    # Stopped early enough that braking within the limits ends inside the box (the braking margin).
-    assert_stopped(result, snapshot, "braking from here: tool position")
+    # Refused when the chunk whose targets leave the box arrives, before any of them executes: at rest inside.
+    assert_stopped(result, snapshot, "outside the workspace box: refused before it executes")
     rest = kin.fk(np.array(snapshot["q"])).translation
     assert np.all(rest >= np.array(box[0])) and np.all(rest <= np.array(box[1])), rest
 
