@@ -20,6 +20,11 @@ from app.control.safety import SafetyViolation
 DOFS = 6
 VELOCITY_SCALES = (1.0, 0.6, 0.3, 0.0)
 PATH_TOLERANCE_RAD = 1e-4
+# set_following keeps the plan it follows when the new pass-through velocity differs from the one that plan
+# assumed by at most this fraction of its norm (plus KEEP_ABS_RAD_S): the next segment takes that up over a
+# whole T_act, where a late re-plan would reshape only what is left of this one.
+KEEP_RELATIVE = 0.02
+KEEP_ABS_RAD_S = 1e-4
 
 
 class ServoStreamer:
@@ -48,6 +53,7 @@ class ServoStreamer:
         self._holding = True
         self._target: np.ndarray | None = None  # the current segment's target
         self._segment_steps = 0  # servo periods since the current target was set
+        self._plan_end_s = 0.0  # when the plan being followed ends, in the segment's time (from its target)
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
 
     @property
@@ -116,22 +122,48 @@ class ServoStreamer:
         """The action after the current target became known mid-segment (UAD's tail, RTC's next chunk):
         re-plan to pass through the target towards it, in the time left of the segment, so the action grid
         is not stretched and the arm does not slow for a stop it will not make. False if there is no
-        segment to re-plan (holding, or the target already reached)."""
+        segment to re-plan (holding, or the target already reached), or if the plan being followed is kept:
+        when the pass-through velocity towards ``following`` is within ``KEEP_RELATIVE`` of the one it
+        assumed, or when the re-plan would reach the target later than it does. That plan was checked when
+        it was made and passes through the target at the pace it assumed; the following action's own
+        segment takes up the difference.
+
+        Why the last condition: late in a segment the arm is on the final phases of a time-synchronised
+        jerk-limited profile, and Ruckig, asked from that state for an end velocity only slightly different
+        (UAD's tail against the extrapolated pace: 0.3 mrad/s), can find only a detour of a few hundred ms
+        for one joint; synchronised to it the other joints would swing past the target, and only the stop
+        at the target would pass the path check: the arm braked at action U-1 where vanilla does not."""
         if self._holding or self._target is None:
             return False
-        remaining = self.action_period_s - self._segment_steps * self.servo_period_s
-        return self._plan_segment(following, max(remaining, self.servo_period_s))
+        elapsed = self._segment_steps * self.servo_period_s
+        remaining = self.action_period_s - elapsed
+        latest = max(remaining, self._plan_end_s - elapsed) + self.servo_period_s
+        assumed = np.array(self._inp.target_velocity)
+        wanted = self._pass_through_velocity(following)
+        if np.max(np.abs(wanted - assumed)) <= KEEP_RELATIVE * np.linalg.norm(assumed) + KEEP_ABS_RAD_S:
+            return False
+        saved = self._saved_input()
+        if self._plan_segment(following, max(remaining, self.servo_period_s), latest, hold_if_refused=False):
+            return True
+        self._restore_input(saved)  # unchanged input: Ruckig goes on with the plan it is following
+        return False
 
-    def _plan_segment(self, following: np.ndarray | None, duration_s: float) -> bool:
-        """Plan towards the current target; False (and holding) when no plan stays within the limits."""
+    def _saved_input(self) -> tuple:
+        inp = self._inp
+        return (inp.control_interface, np.array(inp.target_position), np.array(inp.target_velocity),
+                np.array(inp.target_acceleration), inp.minimum_duration, self._holding, self._plan_end_s)  # fmt: skip
+
+    def _restore_input(self, saved: tuple) -> None:
+        inp = self._inp
+        (inp.control_interface, inp.target_position, inp.target_velocity, inp.target_acceleration,
+         inp.minimum_duration, self._holding, self._plan_end_s) = saved  # fmt: skip
+
+    def _plan_segment(self, following: np.ndarray | None, duration_s: float, latest_s: float | None = None,
+                      hold_if_refused: bool = True) -> bool:  # fmt: skip
+        """Plan towards the current target; False (and holding, unless ``hold_if_refused`` is False) when no
+        plan stays within the limits, or none reaches the target within ``latest_s`` (None: no bound)."""
         clamped = self._target
-        velocity = np.zeros(DOFS)
-        if following is not None:
-            following = np.clip(np.asarray(following, dtype=float), self.lower, self.upper)
-            if following.shape == (DOFS,) and np.all(np.isfinite(following)):
-                velocity = np.clip((following - clamped) / self.action_period_s, -self.max_velocity, self.max_velocity)
-        at_limit = (clamped <= self.lower) | (clamped >= self.upper)
-        velocity[at_limit] = 0.0
+        velocity = self._pass_through_velocity(following)
         inp = self._inp
         inp.control_interface = ControlInterface.Position
         inp.target_position = clamped
@@ -146,11 +178,29 @@ class ServoStreamer:
         for scale in VELOCITY_SCALES:
             inp.target_velocity = velocity * scale
             plan = self._plan()
-            if plan is not None and self._extrema_within(plan, self.lower, self.upper):
-                if scale == 0.0 or self._extrema_within(plan, low, high):
-                    return True
-        self._hold()
+            if plan is None or not self._extrema_within(plan, self.lower, self.upper):
+                continue
+            if latest_s is not None and plan.duration > latest_s:
+                continue
+            if scale == 0.0 or self._extrema_within(plan, low, high):
+                self._plan_end_s = self._segment_steps * self.servo_period_s + plan.duration
+                return True
+        if hold_if_refused:
+            self._hold()
         return False
+
+    def _pass_through_velocity(self, following: np.ndarray | None) -> np.ndarray:
+        """The velocity to pass the current target with: towards ``following`` over one T_act, within the
+        velocity limits; zero without a (finite) following action and on a joint whose target is at a limit."""
+        clamped = self._target
+        velocity = np.zeros(DOFS)
+        if following is not None:
+            following = np.clip(np.asarray(following, dtype=float), self.lower, self.upper)
+            if following.shape == (DOFS,) and np.all(np.isfinite(following)):
+                velocity = np.clip((following - clamped) / self.action_period_s, -self.max_velocity, self.max_velocity)
+        at_limit = (clamped <= self.lower) | (clamped >= self.upper)
+        velocity[at_limit] = 0.0
+        return velocity
 
     def _plan(self) -> Trajectory | None:
         """The trajectory the current input would give, computed without touching the streaming state

@@ -1,6 +1,7 @@
 """Streamer properties: limits always held, smooth through a stream, holds end at rest."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -152,3 +153,76 @@ def test_a_following_action_known_mid_segment_passes_through_without_stretching_
 def test_set_following_without_a_segment_is_refused():
     s = make()
     assert not s.set_following(np.full(6, 0.1))  # holding: nothing to pass through
+
+
+def stream_chunk(motion, actions, tail_at_s=None, urgent=4, ticks=80):
+    """Speeds (rad/s, per tick) and action start ticks of one chunk driven as the servo loop drives it:
+    an action starts at the first tick at or after its due time on the T_act grid; with ``tail_at_s`` only
+    the first ``urgent`` actions are known until then (UAD), the last of them pushed expecting a following
+    one, which is handed over at the first tick after the tail lands."""
+    q = [motion.tick()]
+    starts, following_known, i, due = [], False, 0, 0.0
+    for k in range(ticks):
+        now = k * DT
+        known = len(actions) if tail_at_s is None or now >= tail_at_s - 1e-9 else urgent
+        if now >= due - 1e-9 and i < len(actions):
+            following = actions[i + 1] if i + 1 < min(known, len(actions)) else None
+            in_flight = following is None and i + 1 < len(actions)
+            motion.push_action(actions[i], following, expect_following=in_flight)
+            following_known, due, i = following is not None, due + T_ACT, i + 1
+            starts.append(k)
+        elif i > 0 and not following_known and i < known:
+            motion.update_following(actions[i])
+            following_known = True
+        q.append(motion.tick())
+    return np.linalg.norm(np.diff(np.array(q), axis=0), axis=1) / DT, starts
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("tail_at_s", [0.160, 0.184])
+def test_the_tail_handed_over_late_in_the_last_urgent_action_keeps_vanillas_pace(direction, tail_at_s):
+    """The sleeping model's chunk (1 mm per action in x) from the home pose, U = 4: the tail lands one or
+    four ticks into action 3. Four ticks in, Ruckig's re-plan towards the tail's (0.3 mrad/s different)
+    pass-through velocity was a detour of ~235 ms in one direction; the streamer planned a stop at action 3
+    instead and the arm was 3.5% slower than vanilla's around action 4 (0.985 of vanilla at its start)."""
+    from app.config import CONFIG_DIR, load_config
+    from app.control.motion import MotionController
+
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    home = np.array(cfg.robot.home_joints_rad)
+    actions = np.zeros((10, 7))
+    actions[:, 0] = direction * 0.001 * np.arange(1, 11)
+    actions[:, 6] = 0.5
+    speeds = {}
+    for mode, tail in (("vanilla", None), ("uad", tail_at_s)):
+        motion = MotionController(cfg)
+        motion.reset(home)
+        motion.start_chunk(home)
+        speeds[mode], starts = stream_chunk(motion, actions, tail)
+    around = slice(starts[3], starts[6])  # from action U-1 to U+2
+    ratio = speeds["uad"][around] / speeds["vanilla"][around]
+    assert np.all(np.abs(ratio - 1) < 0.005), np.round(ratio, 4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(target, target, st.integers(0, STEPS_PER_ACTION)), min_size=1, max_size=10),
+       st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))  # fmt: skip
+def test_followings_handed_over_mid_segment_stay_within_limits_and_hold_ends_at_rest(segments, start):
+    """Each target pushed expecting a following one (UAD's tail in flight), then handed one (random, out of
+    range, far away, non-finite) after a random number of ticks, or never: kept or re-planned, the limits hold."""
+    s = make(np.array(start))
+    commands = [s.position]
+    for t, following, after in segments:
+        if t is None:
+            s.hold()
+        else:
+            s.set_target(t, expect_following=True)
+        for k in range(STEPS_PER_ACTION):
+            if k == after and following is not None:
+                s.set_following(following)
+            commands.append(s.step())
+    s.hold()
+    for _ in range(400):
+        commands.append(s.step())
+    check_limits(np.array(commands))
+    assert s.at_rest
