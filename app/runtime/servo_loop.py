@@ -288,7 +288,8 @@ class ServoLoop:
             self._pending = self.motion.tick()
             next_action_ns = 0
             waited = True  # the first action starts whenever it is available
-            next_tick = time.monotonic()
+            period_ns = int(round(self.period_s * 1e9))
+            next_tick_ns = time.monotonic_ns()  # this tick's scheduled time (integer ns: no drift against T_act)
             consecutive_overruns = 0
             while True:
                 now_ns = time.monotonic_ns()
@@ -304,11 +305,14 @@ class ServoLoop:
                 self._send(sent)
                 self._last_sent = sent
                 self.tick_q_command.append(sent)
-                if now_ns >= next_action_ns:
+                # Due or not is judged on the tick's scheduled time, not on when the sleep woke up: an action due
+                # exactly at a tick (every 4th at 20 Hz and 8 ms) would otherwise start there or one tick later by
+                # the wake-up jitter alone, and the commanded trajectory, laid out on T_s, with it.
+                if next_tick_ns >= next_action_ns:
                     if self._next_action(now_ns, next_action_ns):
                         # Keep the action clock on its own grid: ticks only approximate T_act, and rounding
                         # up to the next tick every action would slow execution down.
-                        next_action_ns = (now_ns if waited else next_action_ns) + self.action_period_ns
+                        next_action_ns = (next_tick_ns if waited else next_action_ns) + self.action_period_ns
                         waited = False
                         self._announce_need(next_action_ns)
                     else:
@@ -319,12 +323,12 @@ class ServoLoop:
                 self._pending = self.motion.tick()
                 if self.after_tick is not None:
                     self.after_tick(now_ns, state, sent)
-                next_tick += self.period_s
-                delay = next_tick - time.monotonic()
+                next_tick_ns += period_ns
+                delay = (next_tick_ns - time.monotonic_ns()) / 1e9
                 if delay > 0:
                     time.sleep(delay)
                 else:  # late: skip the missed ticks (counted as an overrun on the next one), never burst
-                    next_tick = time.monotonic()
+                    next_tick_ns = time.monotonic_ns()
         except DobotError as exc:  # refused: the feedback (a packet or two behind the reply) may say why
             self.stop_reason, self.faulted = f"{self._controller_state_reason()}{type(exc).__name__}: {exc}", True
         except (Fault, StaleFeedbackError, ConnectionError, ReplyTimeoutError, QueueLagError, IKError,
