@@ -79,8 +79,12 @@ def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping=(0.130,
                                               log=lambda *_: None)  # fmt: skip
                 hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
                 try:
-                    # a short warm-up episode, left out of the figures as in the paper
+                    # a short warm-up episode, left out of the figures as in the paper; then back to the home pose,
+                    # so that every mode's episode moves the same joints (joint speed depends on the pose: from
+                    # where each warm-up ended, vanilla's and UAD's speeds at action U differed by 2-3%)
                     EpisodeRunner(run_cfg, engine, hw, "press the button", Path(runs), params).run(1.0)
+                    if hasattr(hw.arm, "move_to_joints"):
+                        hw.arm.move_to_joints(np.asarray(run_cfg.robot.home_joints_rad, dtype=float))
                     result = EpisodeRunner(run_cfg, engine, hw, "press the button", Path(runs), params).run(seconds)
                 finally:
                     engine.close()
