@@ -173,6 +173,7 @@ class _ExecutedRing:
         entry["kind"] = x.KIND_URGENT if kind == "urgent" else x.KIND_TAIL
         entry["due_ns"], entry["start_ns"], entry["request_ns"] = record.due_ns, record.start_ns, record.request_ns
         entry["action"] = action
+        entry["target_q"] = record.target_q if record.target_q is not None else np.full(6, np.nan)
         self._ex["executed_count"] = count + 1
 
 
@@ -795,8 +796,10 @@ class ServoSession:
             for i in range(self._executed_read, count):
                 e = ex["executed"][i % x.EXECUTED_RING]
                 kind = "urgent" if int(e["kind"]) == x.KIND_URGENT else "tail"
+                target = tuple(float(v) for v in e["target_q"])
                 self.executed.append(ExecutedAction(int(e["chunk_id"]), int(e["index"]), int(e["available_ns"]), kind,
-                                                    int(e["due_ns"]), int(e["start_ns"]), int(e["request_ns"])))
+                                                    int(e["due_ns"]), int(e["start_ns"]), int(e["request_ns"]),
+                                                    target if np.all(np.isfinite(target)) else None))  # fmt: skip
                 if self.recorder is not None:
                     self.recorder.executed(int(e["start_ns"]), np.array(e["action"]), kind)
             self._executed_read = max(self._executed_read, count)

@@ -43,7 +43,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
     ])  # fmt: skip
     executed = np.dtype([("chunk_id", "<i8"), ("index", "<i4"), ("kind", "u1"), ("available_ns", "<i8"),
                          ("due_ns", "<i8"), ("start_ns", "<i8"), ("request_ns", "<i8"),
-                         ("action", "<f8", (action_dim,))])  # fmt: skip
+                         ("action", "<f8", (action_dim,)), ("target_q", "<f8", (6,))])  # fmt: skip
     tick = np.dtype([("tick_ns", "<i8"), ("q_measured", "<f8", (6,)), ("q_command", "<f8", (6,))])
     return np.dtype([
         ("heartbeat_ns", "<i8"),

@@ -203,14 +203,15 @@ class ServoLoop:
         self._following_key, following, following_q = self._following_for(chunk, i, actions)
         # The next action of this chunk is the tail still being denoised: keep the pace until it lands.
         in_flight = self._following_key is None and i + 1 < chunk.end and not chunk.handle.done
-        self.motion.push_action(actions[i], following, following_q, expect_following=in_flight)
+        target = self.motion.push_action(actions[i], following, following_q, expect_following=in_flight)
         if self.gripper is not None and self.layout.gripper:
             self.gripper.set_target(float(actions[i][self.layout.gripper[0]]))
         urgent = i < chunk.handle.num_urgent
         times = chunk.handle.times
         available = times.urgent_release_ns if urgent else times.tail_release_ns
         self.executed.append(ExecutedAction(chunk.handle.chunk_id, i, available, "urgent" if urgent else "tail",
-                                            due_ns or chunk.request_ns, now_ns, chunk.request_ns))  # fmt: skip
+                                            due_ns or chunk.request_ns, now_ns, chunk.request_ns,
+                                            tuple(float(v) for v in target.q)))  # fmt: skip
         if self.recorder is not None:
             self.recorder.executed(now_ns, actions[i], "urgent" if urgent else "tail")
         with self._lock:

@@ -5,12 +5,14 @@ streamer advances one T_s per tick), so derivatives use T_s, not the jittery tic
 stamps only place the ticks against the executed actions' start times.
 
 * Speed at tick i: ||q_{i+1} - q_i|| / T_s (rad/s, the commanded joints' norm).
-* A stop: a run of at least ``STOP_TICKS`` ticks with speed below ``STOP_SPEED_RAD_S`` after which
-  the arm still had somewhere to go: the command one action period after the run lies more than
-  ``STOP_DISTANCE_RAD`` from where it stood (a proxy for "the next action lies > 1 mrad away": the
-  session carries no joint target per action). A stop is *at a chunk boundary* when the first
-  action started after it belongs to another chunk than the last one started before it (or none
-  started before it), otherwise *inside a chunk*. The final braking is never followed by motion.
+* A stop: a run of at least ``STOP_TICKS`` ticks with speed below ``STOP_SPEED_RAD_S`` while the next
+  action lies more than ``STOP_DISTANCE_RAD`` from where the arm stood: the joint target of the action
+  executing at the run's last tick, or, if the arm had reached it, of the first action started after
+  the run began (the one it waited for). A hold the policy asked for (the target where the arm stands)
+  and the final braking (no action after it) are no stops. Actions without a joint target (records
+  from before they carried one) fall back to where the command is one action period after the run.
+  A stop is *at a chunk boundary* when the first action started after it belongs to another chunk
+  than the last one started before it (or none started before it), otherwise *inside a chunk*.
 * Mean squared jerk: the mean of ||d^3 q / dt^3||^2 (rad^2/s^6) over the ticks in motion (speed at
   or above the stop threshold).
 """
@@ -56,6 +58,19 @@ def _still_runs(slow: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
+def _somewhere_to_go(stood, targets, executing: int, following: int, later) -> bool:
+    """Whether the arm, standing at ``stood``, still had to go more than STOP_DISTANCE_RAD: to the target of
+    the action ``executing`` (started at or before the run's first tick) or of the action ``following``
+    (the first started after it; none: the final stop). ``later``: the command one action period after the
+    run, for actions without a joint target."""
+    if following >= len(targets):
+        return False
+    chosen = [targets[i] for i in (executing, following) if i >= 0]
+    if all(t is not None for t in chosen):
+        return any(float(np.linalg.norm(np.asarray(t) - stood)) > STOP_DISTANCE_RAD for t in chosen)
+    return float(np.linalg.norm(later - stood)) > STOP_DISTANCE_RAD
+
+
 def smoothness(
     tick_ns: list[int], q_command: list[np.ndarray], executed: list[ExecutedAction], period_s: float,
     action_period_s: float,
@@ -68,16 +83,17 @@ def smoothness(
     lookahead = max(1, int(round(action_period_s / period_s)))
     starts = [a.start_ns for a in executed if a.start_ns]
     chunk_of_start = [a.chunk_id for a in executed if a.start_ns]
+    targets = [a.target_q for a in executed if a.start_ns]
     inside = boundary = 0
     for first, last in _still_runs(speed < STOP_SPEED_RAD_S):
         if last - first + 1 < STOP_TICKS:
             continue
         stood = q[last]
-        later = q[min(n - 1, last + 1 + lookahead)]
-        if np.linalg.norm(later - stood) <= STOP_DISTANCE_RAD:
-            continue  # nothing further to go: a hold the policy asked for, or the final stop
         before = bisect.bisect_right(starts, tick_ns[first]) - 1
         after = bisect.bisect_right(starts, tick_ns[last])
+        later = q[min(n - 1, last + 1 + lookahead)]
+        if not _somewhere_to_go(stood, targets, before, before + 1, later):
+            continue  # nothing further to go: a hold the policy asked for, or the final stop
         if before < 0 or after >= len(starts) or chunk_of_start[before] != chunk_of_start[after]:
             boundary += 1
         else:

@@ -59,6 +59,7 @@ class ExecutedAction:
     due_ns: int = 0
     start_ns: int = 0
     request_ns: int = 0
+    target_q: tuple | None = None  # the joint target the action was converted to (rad); None where unknown
 
 
 @dataclass

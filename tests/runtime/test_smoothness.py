@@ -51,3 +51,36 @@ def test_speed_at_action_start_per_chunk():
     t = ticks(100)
     executed = [ExecutedAction(c, i, 0, "tail", start_ns=t[10 + 40 * c + 5 * i]) for c in range(2) for i in range(3)]
     assert speeds_at_action_start(t, q, executed, 2, T_S) == pytest.approx([0.1, 0.1])
+
+
+def stream(speeds):
+    q = [np.zeros(6)]
+    for v in speeds:
+        q.append(q[-1] + np.array([v * T_S, 0, 0, 0, 0, 0]))
+    return q
+
+
+def test_a_stop_is_judged_by_the_next_actions_joint_target():
+    # move, stand 5 ticks, creep on at 0.015 rad/s (0.7 mrad in the action period after the stop), move on
+    q = stream([0.2] * 40 + [0.0] * 5 + [0.015] * 20 + [0.2] * 40)
+    t = ticks(len(q))
+    standing = q[45]
+    far = tuple(standing + np.array([0.005, 0, 0, 0, 0, 0]))  # the action it waits for: 5 mrad on
+    executed = [ExecutedAction(0, 0, 0, "urgent", start_ns=t[0], target_q=tuple(standing)),
+                ExecutedAction(0, 1, 0, "tail", start_ns=t[47], target_q=far)]  # fmt: skip
+    assert smoothness(t, q, executed, T_S, T_ACT).stops_inside_chunks == 1
+    # without joint targets the old proxy (the command one T_act later) misses it
+    blind = [ExecutedAction(0, 0, 0, "urgent", start_ns=t[0]), ExecutedAction(0, 1, 0, "tail", start_ns=t[47])]
+    assert smoothness(t, q, blind, T_S, T_ACT).stops_inside_chunks == 0
+
+
+def test_a_hold_at_the_next_actions_target_is_no_stop():
+    # the policy asks to stay: the next action's target is where the arm stands, then it moves on
+    q = stream([0.2] * 40 + [0.0] * 10 + [0.2] * 40)
+    t = ticks(len(q))
+    here = tuple(q[45])
+    executed = [ExecutedAction(0, 0, 0, "urgent", start_ns=t[0], target_q=here),
+                ExecutedAction(0, 1, 0, "tail", start_ns=t[44], target_q=here),
+                ExecutedAction(0, 2, 0, "tail", start_ns=t[50], target_q=tuple(q[60]))]  # fmt: skip
+    fig = smoothness(t, q, executed, T_S, T_ACT)
+    assert fig.stops_inside_chunks + fig.stops_at_boundaries == 0
