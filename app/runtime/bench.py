@@ -122,6 +122,11 @@ def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping=(0.130,
             u = r["num_urgent"]
             mine, theirs = r["speed_at_action_start_rad_s"][u], vanilla["speed_at_action_start_rad_s"][u]
             r["speed_ratio_at_u"] = mine / theirs if theirs > 0 else None
+            # the control: before action U-1 the modes execute alike, so a ratio there comes from the chunks'
+            # starts (the chunk reference is read while the arm still brakes), not from UAD
+            if u >= 3:  # actions 0 and 1 start from rest: no ratio to speak of
+                mine, theirs = r["speed_at_action_start_rad_s"][u - 2], vanilla["speed_at_action_start_rad_s"][u - 2]
+                r["speed_ratio_at_u_minus_2"] = mine / theirs if theirs > 0 else None
     return {
         "policy": policy,
         "seconds_per_mode": seconds,
@@ -157,7 +162,9 @@ def targets(result: dict) -> list[tuple[str, bool, str]]:
         ratio = r["speed_ratio_at_u"]
         out.append((f"{r['mode']}: speed at action U={r['num_urgent']} within 2% of vanilla's",
                     ratio is not None and abs(ratio - 1) <= SPEED_TOLERANCE,
-                    f"ratio {ratio:.3f}" if ratio is not None else "vanilla did not move there"))  # fmt: skip
+                    (f"ratio {ratio:.3f}" if ratio is not None else "vanilla did not move there")
+                    + (f" (at U-2, where the modes do not differ yet: {r['speed_ratio_at_u_minus_2']:.3f})"
+                       if r.get("speed_ratio_at_u_minus_2") is not None else "")))  # fmt: skip
         jerk = r["mean_sq_jerk_rad2_s6"] / vanilla["mean_sq_jerk_rad2_s6"] if vanilla["mean_sq_jerk_rad2_s6"] else None
         out.append((f"{r['mode']}: jerk within 10% of vanilla's", jerk is not None and abs(jerk - 1) <= JERK_TOLERANCE,
                     f"ratio {jerk:.3f}" if jerk is not None else "vanilla has no jerk figure"))  # fmt: skip
