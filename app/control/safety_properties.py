@@ -121,6 +121,33 @@ def streamer_holds_its_limits(targets: list, start: list, scale: float) -> None:
     assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
 
 
+def hand_over_holds_the_limits(segments: list, start: list, scale: float) -> None:
+    """Each target pushed expecting a following one (UAD's tail in flight), then handed one (random, out of
+    range, far away, non-finite) after a random number of ticks, or never: kept or re-planned, the scaled
+    limits hold and holding ends at rest."""
+    s = setup(scale)
+    streamer = make_streamer(s.cfg, s.limits)
+    streamer.reset(np.clip(np.array(start), s.limits.lower_rad, s.limits.upper_rad))
+    steps = round(1.0 / s.cfg.policy.action_rate_hz / s.cfg.robot.servo_period_s)
+    commands = [streamer.position]
+    for t, following, after in segments:
+        if t is None:
+            streamer.hold()
+        else:
+            streamer.set_target(t, expect_following=True)
+        for k in range(steps):
+            if k == after and following is not None:
+                streamer.set_following(following)
+            commands.append(streamer.step())
+    streamer.hold()
+    for _ in range(BRAKE_TICKS):
+        commands.append(streamer.step())
+        if streamer.at_rest:
+            break
+    assert streamer.at_rest
+    assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
+
+
 def braking_margin_keeps_the_arm_inside(direction: list, speed: float, half_sizes: list, scale: float) -> None:
     """The tool streamed at ``speed`` towards a face of a box around it stops early enough to rest inside:
     every command sent, the whole stop and the rest position are in the box and above the table."""
@@ -171,6 +198,10 @@ PROPERTIES = {
     "streamer holds its limits": (
         streamer_holds_its_limits,
         (st.lists(target, min_size=1, max_size=12), st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))),
+    "hand-over holds the limits": (
+        hand_over_holds_the_limits,
+        (st.lists(st.tuples(target, target, st.integers(0, 6)), min_size=1, max_size=10),
+         st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))),
     "braking margin keeps the arm inside": (
         braking_margin_keeps_the_arm_inside,
         (st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.05, 0.45),

@@ -13,6 +13,7 @@ from app.control.safety_properties import braking_margin_keeps_the_arm_inside, h
 
 @pytest.mark.parametrize(("name", "examples"), [("checker passes only safe commands", 300),
                                                 ("streamer holds its limits", 60),
+                                                ("hand-over holds the limits", 60),
                                                 ("braking margin keeps the arm inside", 15)])  # fmt: skip
 def test_safety_property(name, examples):
     hypothesis_test(name, examples)()

@@ -2,8 +2,6 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from app.control.streamer import ServoStreamer
 
@@ -20,14 +18,6 @@ def make(q0=None):
     return s
 
 
-target = st.one_of(
-    st.none(),  # a missing action
-    st.lists(st.floats(-10, 10), min_size=6, max_size=6).map(np.array),  # random, out of range, huge jumps
-    st.just(np.full(6, np.nan)),
-    st.just(np.array([np.inf, 0, 0, 0, 0, 0])),
-)
-
-
 def check_limits(q: np.ndarray) -> None:
     tol = 1e-6  # rounding of sampled positions
     assert np.all(q >= LOWER - tol) and np.all(q <= UPPER + tol)
@@ -37,26 +27,6 @@ def check_limits(q: np.ndarray) -> None:
     assert np.all(np.abs(v) <= VMAX * (1 + 1e-6) + 1e-6)
     assert np.all(np.abs(a) <= AMAX * (1 + 1e-6) + 1e-4)
     assert np.all(np.abs(j) <= JMAX * (1 + 1e-6) + 1e-2)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(target, min_size=1, max_size=12), st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))
-def test_any_target_sequence_stays_within_limits_and_hold_ends_at_rest(targets, start):
-    s = make(np.array(start))
-    commands = [s.position]
-    for i, t in enumerate(targets):
-        nxt = targets[i + 1] if i + 1 < len(targets) else None
-        if t is None:
-            s.hold()
-        else:
-            s.set_target(t, nxt)
-        for _ in range(STEPS_PER_ACTION):
-            commands.append(s.step())
-    s.hold()
-    for _ in range(400):  # 3.2 s: enough to brake from full speed
-        commands.append(s.step())
-    check_limits(np.array(commands))
-    assert s.at_rest
 
 
 def test_smooth_sine_stream_never_stops_between_targets():
@@ -202,27 +172,3 @@ def test_the_tail_handed_over_late_in_the_last_urgent_action_keeps_vanillas_pace
     around = slice(starts[3], starts[6])  # from action U-1 to U+2
     ratio = speeds["uad"][around] / speeds["vanilla"][around]
     assert np.all(np.abs(ratio - 1) < 0.005), np.round(ratio, 4)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(target, target, st.integers(0, STEPS_PER_ACTION)), min_size=1, max_size=10),
-       st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))  # fmt: skip
-def test_followings_handed_over_mid_segment_stay_within_limits_and_hold_ends_at_rest(segments, start):
-    """Each target pushed expecting a following one (UAD's tail in flight), then handed one (random, out of
-    range, far away, non-finite) after a random number of ticks, or never: kept or re-planned, the limits hold."""
-    s = make(np.array(start))
-    commands = [s.position]
-    for t, following, after in segments:
-        if t is None:
-            s.hold()
-        else:
-            s.set_target(t, expect_following=True)
-        for k in range(STEPS_PER_ACTION):
-            if k == after and following is not None:
-                s.set_following(following)
-            commands.append(s.step())
-    s.hold()
-    for _ in range(400):
-        commands.append(s.step())
-    check_limits(np.array(commands))
-    assert s.at_rest
