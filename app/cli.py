@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="save it as LeRobot's use_relative_actions would (gripper excluded); deploy it with "
         "policy.action_representation: ee_absolute",
     )
+    tiny.add_argument("--dataset", metavar="DIR", help="take the normalisation statistics from this recorded "
+                      "dataset (`nova-uad record`); its features must be the config's feature mapping")  # fmt: skip
+    tiny.add_argument("--repo-id", default=None, help="the dataset's repo id (default local/<DIR's name>)")
     _add_config_args(tiny)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures (--json for machines)")
@@ -377,7 +380,12 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
     target = Path(args.directory)
     if (target / "model.safetensors").exists() and not args.force:
         raise UserError(f"{target}: already holds a checkpoint; pass --force to overwrite it")
-    make_tiny_policy(target, cfg, seed=args.seed, relative_actions=args.relative_actions)
+    stats = None
+    if args.dataset:
+        from app.policy.tiny import dataset_stats
+
+        stats = dataset_stats(cfg, Path(args.dataset), args.repo_id, args.relative_actions)
+    make_tiny_policy(target, cfg, seed=args.seed, relative_actions=args.relative_actions, stats=stats)
     print(f"wrote a tiny pi0.5 to {target} (tokenizer in {target / TOKENIZER_SUBDIR})")
     return 0
 

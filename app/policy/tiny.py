@@ -112,7 +112,44 @@ def tiny_stats(cfg: Config) -> dict[str, dict[str, np.ndarray]]:
     return {"observation.state": stats(state), "action": stats(action)}
 
 
-def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0, relative_actions: bool = False) -> Path:
+def dataset_stats(cfg: Config, root: Path, repo_id: str | None = None, relative_actions: bool = False) -> dict:
+    """Normalisation statistics of observation.state and action from a recorded dataset, as LeRobot computed
+    them (for ``relative_actions``, LeRobot's relative-action statistics over every chunk of the dataset);
+    UserError when the dataset's features are not the config's feature mapping."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.compute_stats import compute_relative_action_stats
+
+    from app.errors import UserError
+    from app.logging.recorder import action_names
+    from app.runtime.episode import state_names
+
+    if not (root / "meta" / "info.json").is_file():
+        raise UserError(f"--dataset {root}: not a LeRobot dataset (no meta/info.json)")
+    dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    features, mapping = dataset.meta.features, cfg.policy.features
+    expected = {
+        "observation.state": state_names(mapping),
+        "action": action_names(mapping.action_layout, mapping.action_dim),
+    }
+    for key, names in expected.items():
+        if key not in features or list(features[key].get("names") or []) != names:
+            got = features.get(key, {}).get("names")
+            raise UserError(f"--dataset {root}: {key} holds {got}, the config's feature mapping {names}")
+    images = {k.removeprefix("observation.images.") for k in features if k.startswith("observation.images.")}
+    if images != set(mapping.images):
+        wanted = sorted(mapping.images)
+        raise UserError(f"--dataset {root}: images {sorted(images)}, the config's feature mapping {wanted}")
+    stats = {key: {name: np.asarray(value, dtype=np.float32) for name, value in dataset.meta.stats[key].items()}
+             for key in expected}  # fmt: skip
+    if relative_actions:
+        relative = compute_relative_action_stats(dataset.hf_dataset, features, cfg.policy.chunk_size, ["gripper"])
+        stats["action"] = {name: np.asarray(value, dtype=np.float32) for name, value in relative.items()}
+    return stats
+
+
+def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0, relative_actions: bool = False,
+                     stats: dict | None = None) -> Path:  # fmt: skip
+    """``stats``: normalisation statistics to save (:func:`dataset_stats`), else :func:`tiny_stats`."""
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.pi05 import processor_pi05
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
@@ -159,7 +196,7 @@ def make_tiny_policy(directory: str | Path, cfg: Config, seed: int = 0, relative
 
     processor_pi05.TokenizerProcessorStep = local_tokenizer_step
     try:
-        pre, post = processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=tiny_stats(cfg))
+        pre, post = processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=stats or tiny_stats(cfg))
     finally:
         processor_pi05.TokenizerProcessorStep = original
     pre.save_pretrained(str(directory))

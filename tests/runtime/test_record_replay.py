@@ -238,3 +238,31 @@ def test_the_operator_discards_one_episode_and_keeps_the_next(tmp_path):
     assert ds.num_episodes == 1 and ds.num_frames == FPS
     recordings = sorted(p.name for p in (tmp_path / "runs").glob("*/episode-*.rrd"))
     assert recordings == ["episode-0000.rrd", "episode-0001.rrd"]  # one per attempt, the discarded one too
+
+
+def test_a_tiny_checkpoint_takes_its_statistics_from_the_recorded_dataset(recorded, tmp_path):
+    """The simulated chain: record on the mock, then a tiny checkpoint with that dataset's features and
+    LeRobot's statistics of it, which loads the way a fine-tuned checkpoint does."""
+    import dataclasses
+
+    from lerobot.datasets import LeRobotDataset
+    from safetensors.numpy import load_file
+
+    from app.policy.loading import load_policy
+
+    root, _, _ = recorded
+    out = tmp_path / "tiny"
+    proc = subprocess.run([*CLI, "make-tiny-policy", str(out), "--dataset", str(root), "--repo-id", REPO_ID],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    stats = LeRobotDataset(REPO_ID, root=root).meta.stats
+    saved = load_file(str(out / "policy_postprocessor_step_0_unnormalizer_processor.safetensors"))
+    for name in ("q01", "q99", "mean"):
+        assert np.allclose(saved[f"action.{name}"], stats["action"][name], atol=1e-6)
+    cfg = load_config(CONFIG_DIR / "sim.yaml", [f"policy.checkpoint_dir={out}", f"policy.tokenizer_dir={out}/tokenizer",
+                                                "policy.action_representation=ee_absolute"])  # fmt: skip
+    load_policy(dataclasses.replace(cfg.policy))
+    wrong = subprocess.run([*CLI, "make-tiny-policy", str(tmp_path / "other"), "--dataset", str(root), "--repo-id",
+                            REPO_ID, "--set", "policy.features.images={front: front}"],
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert wrong.returncode == 2 and "the config's feature mapping" in wrong.stderr and "Traceback" not in wrong.stderr
