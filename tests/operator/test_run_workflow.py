@@ -119,7 +119,7 @@ def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tm
     real = [*CLI, "run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
     proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "safety.require_calibration" in proc.stderr  # no tool offset or box yet
-    real += ["--set", "safety.require_calibration=false"]  # as if calibrated: the instruction's turn
+    real += ["--set", "safety.require_calibration=false", "--set", "robot.address=127.0.0.1"]  # the instruction's turn
     proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "unverified" in proc.stderr
     # real.yaml pointed at a mock on loopback, with the sim's cameras and gripper, to reach the question.

@@ -263,6 +263,7 @@ def test_a_tiny_checkpoint_takes_its_statistics_from_the_recorded_dataset(record
                                                 "policy.action_representation=ee_absolute"])  # fmt: skip
     load_policy(dataclasses.replace(cfg.policy))
     wrong = subprocess.run([*CLI, "make-tiny-policy", str(tmp_path / "other"), "--dataset", str(root), "--repo-id",
-                            REPO_ID, "--set", "policy.features.images={front: front}"],
+                            REPO_ID, "--set", "policy.features.state=[{name: joint_positions, size: 6, unit: rad}]"],
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert wrong.returncode == 2 and "the config's feature mapping" in wrong.stderr and "Traceback" not in wrong.stderr
+    assert "torchcodec" not in wrong.stderr or wrong.stderr.count("\n") <= 2  # LeRobot's fallback in one line
