@@ -215,7 +215,7 @@ def test_the_readme_recording_commands_are_this_cli_s(tmp_path):
     section = text.split("\n## Recording demonstrations\n", 1)[1].split("\n## ", 1)[0]
     lines = [line for block in re.findall(r"```sh\n(.*?)```", section, re.DOTALL) for line in block.splitlines()]
     commands = [shlex.split(line, comments=True) for line in lines if line.startswith(".venv/bin/nova-uad ")]
-    assert {c[1] for c in commands} == {"record", "replay", "mock"}
+    assert {c[1] for c in commands} == {"record", "replay", "mock", "make-tiny-policy", "episode"}  # + to deployment
     for words in commands:
         args = build_parser().parse_args(words[1:])
         if words[1] == "record" and args.mock:
