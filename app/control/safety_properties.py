@@ -77,6 +77,17 @@ def assert_within_limits(commands: np.ndarray, limits: SafetyLimits, period: flo
     assert np.all(np.abs(j) <= limits.max_jerk_rad_s3 * speed_fraction * (1 + TOLERANCE) + 1e-2), "jerk"
 
 
+def hold_to_rest_within_limits(s: Setup, streamer, commands: list) -> None:
+    """Hold, stream until at rest, and check every command sent against the scaled limits."""
+    streamer.hold()
+    for _ in range(BRAKE_TICKS):
+        commands.append(streamer.step())
+        if streamer.at_rest:
+            break
+    assert streamer.at_rest
+    assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
+
+
 # ------------------------------------------------------------------------------------------------ properties
 def checker_passes_only_safe_commands(command: list, prev_offset: list, scale: float) -> None:
     """Whatever the checker lets through is finite, inside the joint limits less the margin, one velocity-
@@ -112,13 +123,7 @@ def streamer_holds_its_limits(targets: list, start: list, scale: float) -> None:
         else:
             streamer.set_target(t, following)
         commands.extend(streamer.step() for _ in range(steps))
-    streamer.hold()
-    for _ in range(BRAKE_TICKS):
-        commands.append(streamer.step())
-        if streamer.at_rest:
-            break
-    assert streamer.at_rest
-    assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
+    hold_to_rest_within_limits(s, streamer, commands)
 
 
 def hand_over_holds_the_limits(segments: list, start: list, scale: float) -> None:
@@ -139,13 +144,7 @@ def hand_over_holds_the_limits(segments: list, start: list, scale: float) -> Non
             if k == after and following is not None:
                 streamer.set_following(following)
             commands.append(streamer.step())
-    streamer.hold()
-    for _ in range(BRAKE_TICKS):
-        commands.append(streamer.step())
-        if streamer.at_rest:
-            break
-    assert streamer.at_rest
-    assert_within_limits(np.array(commands), s.limits, s.cfg.robot.servo_period_s)
+    hold_to_rest_within_limits(s, streamer, commands)
 
 
 def braking_margin_keeps_the_arm_inside(direction: list, speed: float, half_sizes: list, scale: float) -> None:
