@@ -376,11 +376,14 @@ class Controller:
             ex["current_chunk_id"], ex["current_left"] = (-1 if current is None else current), left
             ex["need_since_ns"] = loop.need_since_ns
             ex["need_chunk"] = loop.need_chunk.is_set()
-            if int(ex["offer_seq"]) != offer_seen:
-                offer_seen = int(ex["offer_seq"])
+            offered = int(ex["offer_seq"])
+            if offered != offer_seen:
                 slot = ex["chunks"][int(ex["offer_slot"])]
                 record = x.read_locked(slot)
+                # A writer preempted mid-write (under load) keeps the slot odd: read the offer again next tick
+                # rather than drop it, which would leave the arm waiting for a chunk that never comes.
                 if record is not None:
+                    offer_seen = offered
                     chunk = SharedChunk(slot, int(record["chunk_id"]), int(record["num_urgent"]),
                                         bool(record["streamed"]))  # fmt: skip
                     loop.offer_chunk(chunk, record["q_reference"].copy(), int(record["request_ns"]),

@@ -2,6 +2,7 @@
 nova-uad's IK, streamer, safety checker and watchdogs (judged on the mock's side of the wire)."""
 
 import subprocess
+import threading
 import sys
 import time
 
@@ -191,3 +192,44 @@ def test_a_path_towards_the_table_stops_early_enough_that_the_flange_keeps_its_c
     assert "braking from here: flange" in (robot.stop_reason or ""), robot.stop_reason
     assert controller.arrivals("stop")
     assert tool_of(controller.snapshot()["q"])[2] >= 0.05 - 1e-4
+
+
+def test_a_chunk_offered_while_its_slot_is_being_written_is_taken_a_tick_later_not_lost(robot, controller):
+    """The controller reads an offered chunk on its next tick. A main process preempted in the middle of writing
+    that chunk's slot (its sequence counter odd for longer than the reader retries) must delay the chunk by a
+    tick or two, not drop it: the arm would then wait for it until the stream times out."""
+    from app.runtime import exchange as x
+
+    session = robot.session
+    offer = session.offer_chunk
+    released = []
+
+    def offer_with_a_preempted_writer(handle, q_reference, request_ns, skip=0):
+        slot = session.ex["chunks"][session._offers % x.CHUNK_SLOTS]
+        if not released:
+            slot["seq"] += 1  # the writer holds the slot (odd) from before the offer is visible ...
+        offer(handle, q_reference, request_ns, skip)
+        if not released:
+
+            def let_go():
+                with session.controller.publish_lock:
+                    slot["seq"] += 1  # ... until 0.1 s later, several servo ticks
+
+            released.append(threading.Timer(0.1, let_go))
+            released[0].start()
+
+    session.offer_chunk = offer_with_a_preempted_writer
+    obs = robot.get_observation()
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    for i in range(1, 11):  # 2 mm per action along base x: fewer than one chunk, so nothing waits
+        robot.send_action(pose_action(obs, dx=0.002 * i))
+        time.sleep(period)
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and not robot.stream.drained():
+        robot.stream.flush()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert robot.stream.drained() and robot.stop_reason is None
+    assert tool_of(controller.snapshot()["q"]) - [obs["x_m"], obs["y_m"], obs["z_m"]] == pytest.approx(
+        [0.02, 0.0, 0.0], abs=1e-3
+    )
