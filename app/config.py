@@ -544,8 +544,10 @@ def calibration_refusal(cfg: Config) -> str | None:
     the requirement drives only a simulator: its limits and box are a simulator's."""
     if not cfg.safety.require_calibration:
         if not is_loopback(cfg.robot.address):
-            return (f"robot.address {cfg.robot.address} is not the simulator's loopback, but this config has no "
-                    "safety.require_calibration: drive a real arm with a real config (as configs/real.yaml)")
+            return (
+                f"robot.address {cfg.robot.address} is not the simulator's loopback, but this config has no "
+                "safety.require_calibration: drive a real arm with a real config (as configs/real.yaml)"
+            )
         return None
     missing = []
     offset_keys = ("robot.tool_offset.translation_m", "robot.tool_offset.rotation_axis_angle_rad")

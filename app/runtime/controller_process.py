@@ -665,8 +665,9 @@ class ControllerProcess:
         session = self._session
         if session is not None and not session.finished.is_set():
             session.drain()
-            session.end_lost(reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}",
-                             detected_ns)
+            session.end_lost(
+                reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}", detected_ns
+            )
 
     def _deliver_stop(self) -> str | None:
         """Connect to the dashboard and send Stop(); the reason it could not, or None."""

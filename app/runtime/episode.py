@@ -362,10 +362,15 @@ class EpisodeRunner:
     @staticmethod
     def _controller_figures(loop) -> dict:
         if isinstance(loop, ServoLoop):
-            return {"process": False, "realtime": "a thread of the main process", "realtime_granted": False,
-                    "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
-                    "cpu_percent": round(100.0 * loop.cpu_s / loop.wall_s, 2) if loop.wall_s else 0.0,
-                    "stop_started_ns": loop.stop_started_ns}
+            return {
+                "process": False,
+                "realtime": "a thread of the main process",
+                "realtime_granted": False,
+                "overruns": loop.overruns,
+                "longest_overrun_run": loop.longest_overrun_run,
+                "cpu_percent": round(100.0 * loop.cpu_s / loop.wall_s, 2) if loop.wall_s else 0.0,
+                "stop_started_ns": loop.stop_started_ns,
+            }
         return {"process": True, "realtime": loop.realtime, "realtime_granted": loop.controller.realtime_granted,
                 "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
                 "cpu_percent": round(loop.cpu_percent, 2), "stop_started_ns": loop.stop_started_ns}  # fmt: skip

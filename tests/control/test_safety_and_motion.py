@@ -1,4 +1,3 @@
-
 """Safety checks (property and fault-injection tests) and the slow set-up move."""
 
 import dataclasses

@@ -2,8 +2,8 @@
 nova-uad's IK, streamer, safety checker and watchdogs (judged on the mock's side of the wire)."""
 
 import subprocess
-import threading
 import sys
+import threading
 import time
 
 import numpy as np

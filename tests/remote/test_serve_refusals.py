@@ -32,8 +32,11 @@ def shipped_token() -> str:
         (["--set", "remote.tls_cert=/tmp/server.crt"], None, "remote.tls_cert is set without remote.tls_key"),
         (["--set", "remote.tls_key=/tmp/server.key"], None, "remote.tls_key is set without remote.tls_cert"),
         (["--bind", "0.0.0.0:0"], "a-long-random-token-for-the-test", "0.0.0.0:0 is not a loopback address: TLS"),
-        (["--bind", "192.168.10.2:0", "--set", "remote.tls_cert=/tmp/c", "--set", "remote.tls_key=/tmp/k"], None,
-         "192.168.10.2:0 is not a loopback address: a token"),
+        (
+            ["--bind", "192.168.10.2:0", "--set", "remote.tls_cert=/tmp/c", "--set", "remote.tls_key=/tmp/k"],
+            None,
+            "192.168.10.2:0 is not a loopback address: a token",
+        ),
         (["--bind", "127.0.0.1:0"], "shipped", "placeholder token"),
     ],
 )
