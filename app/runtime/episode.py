@@ -35,9 +35,10 @@ from app.runtime.servo_loop import ServoLoop, joint_logger
 from app.runtime.smoothness import smoothness, speeds_at_action_start
 from app.runtime.timeline import ChunkTiming, compute_figures
 from drivers.cameras.stream import CameraStalled, CameraStream, CameraWatchdog, open_camera
-from drivers.dobot.arm import NovaArm, StaleFeedbackError
+from drivers.dobot.arm import ArmState, NovaArm, StaleFeedbackError
 
 MIN_FREE_DISK_BYTES = 512 * 1024**2
+STATE_POLL_S = 0.0005  # arm_state_at: a packet is seen within half a millisecond of its arrival
 DISK_CHECK_EVERY_S = 0.008  # a statvfs costs microseconds: a full disk stops the arm within a servo period or two
 _FIRST_EPISODE_OF_PROCESS = [True]
 
@@ -156,9 +157,36 @@ def state_names(features: FeatureMapping) -> list[str]:
     return [name for comp in features.state for name in STATE_NAMES[comp.name]]
 
 
-def state_vector(cfg: Config, hw: Hardware) -> tuple[np.ndarray, np.ndarray]:
-    """(observation.state as the feature mapping lays it out, the measured joints it was made from)."""
-    state = hw.arm.state()
+def arm_state_at(arm, t_ns: int, timeout_s: float) -> ArmState:
+    """The measured arm state at ``t_ns`` (monotonic): joints and joint speeds interpolated between the feedback
+    packets received either side of it, waiting up to ``timeout_s`` for the one after.
+
+    Why: the newest packet, read whenever a frame loop runs, is up to one feedback period (8 ms) old, and a
+    different age every frame (20 fps is 6.25 packets a frame), so a steady motion sampled that way seems to
+    change speed by 15 % from frame to frame; a demonstration recorded like that asks the arm, when replayed, for
+    accelerations its jerk limit cannot give within one action. The newest packet is returned when none from
+    before ``t_ns`` was seen (the caller came late) or none after it arrives in time."""
+    deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+    state, before = arm.state(), None
+    while state.received_ns < t_ns:
+        before = state
+        while state.received_ns == before.received_ns:
+            if time.monotonic_ns() > deadline:
+                return state
+            time.sleep(STATE_POLL_S)
+            state = arm.state()
+    if before is None:
+        return state
+    w = (t_ns - before.received_ns) / (state.received_ns - before.received_ns)
+    return dataclasses.replace(state, q_rad=before.q_rad + w * (state.q_rad - before.q_rad),
+                               qd_rad_s=before.qd_rad_s + w * (state.qd_rad_s - before.qd_rad_s),
+                               received_ns=t_ns)  # fmt: skip
+
+
+def state_vector(cfg: Config, hw: Hardware, state: ArmState | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(observation.state as the feature mapping lays it out, the measured joints it was made from): of
+    ``state``, else of the newest feedback."""
+    state = hw.arm.state() if state is None else state
     q = state.q_rad
     pose = hw.kinematics.fk(q)
     parts = []

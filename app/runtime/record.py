@@ -209,12 +209,16 @@ class Recorder:
                                 f"```yaml\n{dump_yaml(robot.deployment)}```")  # fmt: skip
         frames, ended_by, previous = 0, "time limit", None
         start = time.monotonic()
+        period_ns, first_frame_ns = int(round(period * 1e9)), time.monotonic_ns()
         try:
             for k in range(self.frames_per_episode + 1):
-                delay = start + k * period - time.monotonic()
+                frame_ns = first_frame_ns + k * period_ns
+                delay = (frame_ns - time.monotonic_ns()) / 1e9
                 if delay > 0:
                     time.sleep(delay)
-                observation = robot.get_observation()
+                # The arm's state at the frame's own time, not whenever this loop got to it: stored actions are
+                # the poses one frame apart, and a replay follows them as T_act apart.
+                observation = robot.get_observation(at_ns=frame_ns)
                 action = teleop.get_action()
                 robot.send_action(action)  # dragging: the gripper's target only
                 now_ns = time.monotonic_ns()

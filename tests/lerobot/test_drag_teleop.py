@@ -13,6 +13,7 @@ from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
 from lerobot_teleoperator_nova2_drag import Nova2Drag, Nova2DragConfig
 
 from app.config import CONFIG_DIR, load_config
+from app.control.kinematics import Nova2Kinematics
 from drivers.mock.controller import HandScript, MockController, MockSettings
 
 NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
@@ -90,3 +91,35 @@ def test_drag_teaching_commands_nothing_and_the_teleoperator_follows_the_hand(tm
                 teleop.disconnect()
             robot.disconnect()
         assert mock.arrivals("stopdrag") and mock.snapshot()["mode"] != 6  # left drag mode on disconnect
+
+
+def test_a_recorder_s_observation_is_the_arm_at_the_frame_s_time_not_the_newest_packet(tmp_path):
+    """`get_observation(at_ns=...)` (what `nova-uad record` asks for each frame): the pose the hand held the arm at
+    that instant, from the packets either side of it, where the newest packet is up to a feedback period old."""
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    kin = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad), hand=SCRIPT)) as mock:
+        robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
+                                            calibration_dir=tmp_path, drag=True))  # fmt: skip
+        robot.connect()
+        try:
+            samples = []
+            first = time.monotonic_ns() + 300_000_000  # the hand moves 0.2 s after drag mode began
+            for k in range(24):  # 20 fps over the hand's 1.2 s
+                frame_ns = first + k * 50_000_000
+                time.sleep(max(0.0, (frame_ns - time.monotonic_ns()) / 1e9))
+                newest = robot.get_observation()
+                samples.append((frame_ns, robot.get_observation(at_ns=frame_ns), newest))
+        finally:
+            robot.disconnect()
+        truth = mock.motion()
+    times = np.array([t for t, _, _ in truth], dtype=float)
+    joints = np.array([q for _, q, _ in truth])
+    at_frame, newest_error = [], []
+    for frame_ns, obs, newest in samples:
+        q = np.array([np.interp(frame_ns, times, joints[:, j]) for j in range(6)])
+        x = kin.fk(q).translation
+        at_frame.append(np.linalg.norm([obs[n] - v for n, v in zip(("x_m", "y_m", "z_m"), x)]))
+        newest_error.append(np.linalg.norm([newest[n] - v for n, v in zip(("x_m", "y_m", "z_m"), x)]))
+    assert max(newest_error) > 5e-4  # sampled whenever the loop ran: up to 8 ms behind at up to 0.16 m/s
+    assert max(at_frame) < 2e-4, np.round(np.array(at_frame) * 1000, 3)

@@ -36,12 +36,13 @@ from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnected
 from app.config import Config, load_config, require_calibration, validate
 from app.logging.recorder import action_names
 from app.runtime.action_stream import ActionStream
-from app.runtime.episode import Hardware, connect_hardware, state_names, state_vector
+from app.runtime.episode import Hardware, arm_state_at, connect_hardware, state_names, state_vector
 from app.runtime.servo_loop import BRAKE_TIMEOUT_S
 from drivers.dobot.protocol import MODE_BACKDRIVE
 from lerobot_robot_dobot_nova2.config_dobot_nova2 import DobotNova2Config
 
 DISCONNECT_WAIT_S = BRAKE_TIMEOUT_S + 5.0  # braking, then Stop() (which may reconnect once)
+STATE_AT_TIMEOUT_S = 0.025  # get_observation(at_ns): three 8 ms feedback periods for the packet after at_ns
 MODE_CHANGE_TIMEOUT_S = 2.0  # the feedback shows drag mode entered or left within a few packets
 
 
@@ -195,10 +196,16 @@ class DobotNova2(Robot):
         """Why the servo session ended (None while it runs)."""
         return self.session.stop_reason if self.session is not None and self.session.finished.is_set() else None
 
-    def get_observation(self) -> dict:
+    def get_observation(self, at_ns: int | None = None) -> dict:
+        """The state and camera frames now; with ``at_ns`` (a recorder's frame time, monotonic) the arm's state is
+        the one measured at that instant (:func:`app.runtime.episode.arm_state_at`), waiting for the packet after
+        it if need be."""
         if not self.is_connected:
             raise DeviceNotConnectedError(f"{self} is not connected")
-        vector, _ = state_vector(self._cfg, self.hw)
+        arm = None
+        if at_ns is not None:
+            arm = arm_state_at(self.hw.arm, at_ns, STATE_AT_TIMEOUT_S)
+        vector, _ = state_vector(self._cfg, self.hw, arm)
         obs: dict = {name: float(v) for name, v in zip(self.state_names, vector)}
         for key, name in self._cfg.policy.features.images.items():
             obs[key] = self.hw.cameras[name].latest()[0]
