@@ -83,14 +83,15 @@ class MotionController:
         self.converter.start_chunk(q_reference)
 
     def push_action(self, action: np.ndarray, following: np.ndarray | None = None,
-                    following_q: np.ndarray | None = None, expect_following: bool = False) -> JointTarget:  # fmt: skip
+                    following_q: np.ndarray | None = None, expect_following: bool = False,
+                    duration_s: float | None = None) -> JointTarget:  # fmt: skip
         """The action due now becomes the streamer's target, passing towards the next one if it is known:
         ``following`` (the next action of this chunk) or ``following_q`` (joints already converted, e.g.
         the next chunk's first action from :meth:`preview_next_chunk`); ``expect_following`` when it is
-        still being computed (see :meth:`ServoStreamer.set_target`)."""
+        still being computed; ``duration_s`` until the next action is due (see :meth:`ServoStreamer.set_target`)."""
         target = self.converter.convert(action)
         ahead = self.converter.convert(following, commit=False).q if following is not None else following_q
-        if not self.streamer.set_target(target.q, ahead, expect_following):
+        if not self.streamer.set_target(target.q, ahead, expect_following, duration_s):
             raise SafetyViolation(f"action target {np.round(target.q, 4).tolist()} cannot be reached within the "
                                   "joint limits from the arm's motion: dropped, holding")  # fmt: skip
         return target

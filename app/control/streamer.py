@@ -2,10 +2,12 @@
 
 A new action target arrives every action period T_act; the control loop calls :meth:`step`
 every servo period and sends what it returns (the ServoJ `t` equals the servo period). Each
-segment gets ``minimum_duration = T_act`` and a target velocity taken from the following
-action when it is already known, zero only when it is not, so a stream of targets is followed
-without stopping at each one. Without a next target the streamer brakes to rest (Ruckig's
-velocity interface: no overshoot, no turning back) and holds. The free Ruckig ignores position
+segment is planned to reach its target when the next action is due, passing through it with the
+velocity of a Catmull-Rom spline through the targets (from the previous target towards the following
+action, when that is already known; zero only when it is not), so a stream of targets is followed
+without stopping at each one; a target reached before the next action starts is passed at that
+velocity. Without a next target the streamer brakes to rest (Ruckig's velocity interface: no
+overshoot, no turning back) and holds. The free Ruckig ignores position
 limits, so targets are clamped here and every planned trajectory's position extrema are
 checked before it is followed.
 """
@@ -59,6 +61,9 @@ class ServoStreamer:
         self._holding = True
         self._target: np.ndarray | None = None  # the current segment's target
         self._segment_steps = 0  # servo periods since the current target was set
+        self._segment_s = action_period_s  # the time the current segment was planned to take
+        self._previous: np.ndarray | None = None  # the target before the current one, while streaming through it
+        self._passing = False  # the target is reached: passing it at its pass-through velocity
         self._plan_end_s = 0.0  # when the plan being followed ends, in the segment's time (from its target)
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
 
@@ -91,6 +96,7 @@ class ServoStreamer:
         self._hold()
 
     def _hold(self) -> None:
+        self._passing = False
         self._inp.control_interface = ControlInterface.Velocity
         self._inp.target_velocity = np.zeros(DOFS)
         self._inp.target_acceleration = np.zeros(DOFS)
@@ -108,9 +114,16 @@ class ServoStreamer:
         if not self._holding and np.any(np.asarray(self._inp.target_velocity) != 0.0):
             self._hold()
 
-    def set_target(self, target: np.ndarray, following: np.ndarray | None = None,
-                   expect_following: bool = False) -> bool:  # fmt: skip
+    def set_target(self, target: np.ndarray, following: np.ndarray | None = None, expect_following: bool = False,
+                   duration_s: float | None = None) -> bool:  # fmt: skip
         """The action due now (and the one after it, if already released). False if refused (held).
+
+        ``duration_s``: the time until the next action is due (default T_act). Actions start on the first servo
+        tick at or after their time on the T_act grid, so up to a servo period late; a segment planned for a
+        whole T_act from there would reach its target up to a period after the next one starts, and the next
+        segment would start with a distance its pass-through velocities do not fit. Against the jerk limit
+        Ruckig then finds only a detour (a "blocked" duration), the path check refuses it, and the arm stops
+        at a target it should pass: millimetres off a replayed path, where the pace was steady.
 
         ``expect_following``: the next action is being computed (UAD's tail in flight) and will very likely
         arrive during this segment; until :meth:`set_following` gives it, the segment passes through the
@@ -122,11 +135,13 @@ class ServoStreamer:
             self._hold()
             return False
         previous = self._target
+        self._previous = None if self._holding else previous
         self._target = np.clip(target, self.lower, self.upper)
         if following is None and expect_following and previous is not None:
             following = 2 * self._target - previous
         self._segment_steps = 0
-        if not self._plan_segment(following, self.action_period_s):
+        self._segment_s = self.action_period_s if duration_s is None else max(duration_s, self.servo_period_s)
+        if not self._plan_segment(following, self._segment_s):
             self.rejected_targets += 1
             return False
         return True
@@ -146,10 +161,10 @@ class ServoStreamer:
         (UAD's tail against the extrapolated pace: 0.3 mrad/s), can find only a detour of a few hundred ms
         for one joint; synchronised to it the other joints would swing past the target, and only the stop
         at the target would pass the path check: the arm braked at action U-1 where vanilla does not."""
-        if self._holding or self._target is None:
+        if self._holding or self._passing or self._target is None:
             return False
         elapsed = self._segment_steps * self.servo_period_s
-        remaining = self.action_period_s - elapsed
+        remaining = self._segment_s - elapsed
         latest = max(remaining, self._plan_end_s - elapsed) + self.servo_period_s
         assumed = np.array(self._inp.target_velocity)
         wanted = self._pass_through_velocity(following)
@@ -183,7 +198,7 @@ class ServoStreamer:
         inp.target_velocity = velocity
         inp.target_acceleration = np.zeros(DOFS)
         inp.minimum_duration = duration_s
-        self._holding = False
+        self._holding = self._passing = False
         # An infeasible pass-through velocity makes Ruckig back up for a run-up or swing past the
         # target; scale it down until the plan heads straight for the target.
         start = np.asarray(inp.current_position)
@@ -203,14 +218,25 @@ class ServoStreamer:
         return False
 
     def _pass_through_velocity(self, following: np.ndarray | None) -> np.ndarray:
-        """The velocity to pass the current target with: towards ``following`` over one T_act, within the
-        velocity limits; zero without a (finite) following action and on a joint whose target is at a limit."""
+        """The velocity to pass the current target with, within the velocity limits: a Catmull-Rom spline's,
+        from the previous target to ``following`` over two T_act (towards ``following`` over one T_act when
+        the arm comes from rest or from braking); zero without a (finite) following action and on a joint whose
+        target is at a limit.
+
+        Why not simply towards ``following``: the segment then ends at the speed of the next one while it has
+        the distance of its own, so wherever the pace changes (an arm speeding up or slowing down, every
+        segment of a demonstration) Ruckig has to slow down and catch up within one T_act against the jerk
+        limit, which it often cannot: see :meth:`set_target`."""
         clamped = self._target
         velocity = np.zeros(DOFS)
         if following is not None:
             following = np.clip(np.asarray(following, dtype=float), self.lower, self.upper)
             if following.shape == (DOFS,) and np.all(np.isfinite(following)):
-                velocity = np.clip((following - clamped) / self.action_period_s, -self.max_velocity, self.max_velocity)
+                if self._previous is not None:
+                    velocity = (following - self._previous) / (2 * self.action_period_s)
+                else:
+                    velocity = (following - clamped) / self.action_period_s
+                velocity = np.clip(velocity, -self.max_velocity, self.max_velocity)
         at_limit = (clamped <= self.lower) | (clamped >= self.upper)
         velocity[at_limit] = 0.0
         return velocity
@@ -237,9 +263,22 @@ class ServoStreamer:
         q = np.array(self._out.new_position)
         self._out.pass_to_input(self._inp)
         self._segment_steps += 1
-        if result == Result.Finished and not self._holding:
-            self._hold()  # reached the target; without a new one, come to rest rather than turn back
+        if result == Result.Finished and not self._holding and not self._passing:
+            self._pass_target()
         return q
+
+    def _pass_target(self) -> None:
+        """The target is reached. With a pass-through velocity, go on at it until the next action starts (the
+        segment ended with the next action's due time, within a servo period of that start; the servo loop
+        brakes through :meth:`hold_unless_stopping` if it is not there); at rest, hold: never turn back."""
+        if not np.any(np.asarray(self._inp.target_velocity) != 0.0):
+            self._hold()
+            return
+        self._passing = True
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.target_velocity = np.array(self._inp.current_velocity)
+        self._inp.target_acceleration = np.zeros(DOFS)
+        self._inp.minimum_duration = None
 
     # ---------------------------------------------------------------- braking margin
     @property

@@ -54,6 +54,11 @@ def controller_fault(state, last_command, max_tracking_error_rad: float) -> str 
     """Why nothing may be streamed to the arm in this state, or None: E-stop, collision, error,
     protective stop, a mode other than enabled or running (drag mode included), or the measured joints
     too far from the last command sent (``last_command`` None: nothing sent yet)."""
+    return mode_fault(state) or tracking_fault(state, last_command, max_tracking_error_rad)
+
+
+def mode_fault(state) -> str | None:
+    """Why the controller's own state forbids streaming, or None (see :func:`controller_fault`)."""
     if state.estop:
         return "emergency stop active on the controller"
     if state.collision:
@@ -64,6 +69,11 @@ def controller_fault(state, last_command, max_tracking_error_rad: float) -> str 
         return "protective stop on the controller"
     if not state.enabled or state.mode not in (MODE_ENABLE, MODE_RUNNING):
         return f"robot mode {state.mode_name}{'' if state.enabled else ', not enabled'}: nothing may be streamed"
+    return None
+
+
+def tracking_fault(state, last_command, max_tracking_error_rad: float) -> str | None:
+    """The measured joints too far from the last command sent, or None (``last_command`` None: nothing sent)."""
     if last_command is not None:
         error = np.abs(np.asarray(state.q_rad) - last_command)
         if error.max() > max_tracking_error_rad:
@@ -173,11 +183,14 @@ class ServoLoop:
     # ---------------------------------------------------------------- the loop
     def _check_watchdogs(self):
         state = self.arm.state()  # raises on stale or lost feedback
-        reason = controller_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
+        reason = mode_fault(state)
+        if reason:
+            raise Fault(reason)
+        reason = tracking_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
         if reason:
             # The arm is not where its command is (pushed, blocked): braking along the plan would drag it back
             # to the command at the controller's speed; Stop() where it is instead.
-            self._stop_in_place = reason.startswith("tracking error")
+            self._stop_in_place = True
             raise Fault(reason)
         if self.gripper is not None and self.gripper.error:
             raise Fault(self.gripper.error)
@@ -209,9 +222,10 @@ class ServoLoop:
                                       "refused before it executes")  # fmt: skip
             chunk.checked = upto
 
-    def _next_action(self, now_ns: int, due_ns: int) -> bool:
+    def _next_action(self, now_ns: int, due_ns: int, segment_s: float | None = None) -> bool:
         """Start the next action if one is due (since ``due_ns``; 0: since its chunk's request) and
-        available; False if the arm has to wait."""
+        available, to reach its target in ``segment_s``, when the action after it is due; False if the arm
+        has to wait."""
         with self._lock:
             if self._next is not None and (self._current is None or self.cfg.uad.mode == "rtc"
                                            or self._current.index >= self._current.end):  # fmt: skip
@@ -234,7 +248,7 @@ class ServoLoop:
         # The next action of this chunk is the tail still being denoised: keep the pace until it lands.
         in_flight = (self._following_key is None and i + 1 < chunk.end and not chunk.handle.done
                      and not chunk.handle.streamed)  # fmt: skip
-        target = self.motion.push_action(actions[i], following, following_q, expect_following=in_flight)
+        target = self.motion.push_action(actions[i], following, following_q, in_flight, segment_s)
         if self.gripper is not None and self.layout.gripper:
             self.gripper.set_target(float(actions[i][self.layout.gripper[0]]))
         urgent = i < chunk.handle.num_urgent
@@ -344,10 +358,11 @@ class ServoLoop:
                 # exactly at a tick (every 4th at 20 Hz and 8 ms) would otherwise start there or one tick later by
                 # the wake-up jitter alone, and the commanded trajectory, laid out on T_s, with it.
                 if next_tick_ns >= next_action_ns:
-                    if self._next_action(now_ns, next_action_ns):
-                        # Keep the action clock on its own grid: ticks only approximate T_act, and rounding
-                        # up to the next tick every action would slow execution down.
-                        next_action_ns = (next_tick_ns if waited else next_action_ns) + self.action_period_ns
+                    # Keep the action clock on its own grid: ticks only approximate T_act, and rounding up to the
+                    # next tick every action would slow execution down. The segment ends when the next is due.
+                    following_due_ns = (next_tick_ns if waited else next_action_ns) + self.action_period_ns
+                    if self._next_action(now_ns, next_action_ns, (following_due_ns - next_tick_ns) / 1e9):
+                        next_action_ns = following_due_ns
                         waited = False
                         self._announce_need(next_action_ns)
                     else:

@@ -172,3 +172,47 @@ def test_the_tail_handed_over_late_in_the_last_urgent_action_keeps_vanillas_pace
     around = slice(starts[3], starts[6])  # from action U-1 to U+2
     ratio = speeds["uad"][around] / speeds["vanilla"][around]
     assert np.all(np.abs(ratio - 1) < 0.005), np.round(ratio, 4)
+
+
+def follow_on_the_tick_grid(s, targets, ticks_after=40):
+    """Each target from the first servo tick at or after its time on the T_act grid (6 or 7 ticks apart at 8 ms and
+    50 ms), planned to the next one's time, as the servo loop does; the commands sent."""
+    commands, tick, due = [], 0, 0.0
+    for i in range(1, len(targets)):
+        while tick * DT < due - 1e-12:
+            commands.append(s.step())
+            tick += 1
+        following = targets[i + 1] if i + 1 < len(targets) else None
+        assert s.set_target(targets[i], following, duration_s=due + T_ACT - tick * DT)
+        due += T_ACT
+    commands += [s.step() for _ in range(ticks_after)]
+    return np.array(commands)
+
+
+def distance_to_path(points, path):
+    """Each point's distance (joint space) to the polyline through ``path``."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    out = []
+    for p in points:
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
+        out.append(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
+    return np.array(out)
+
+
+def test_an_accelerating_stream_on_the_tick_grid_passes_through_every_target_without_slowing():
+    """A demonstration replayed: a minimum-jerk move sampled at 20 Hz (its speed changes every action) started on
+    the 8 ms tick grid. Planned to pass each target towards the next one with a zero end acceleration over a whole
+    T_act from a late tick, segment after segment found only detours against the jerk limit, stopped at targets it
+    should pass, and left the path by millimetres."""
+    duration, distance = 2.0, np.array([0.0, -0.35, 0.4, -0.08, 0.0, 0.2])
+    s_grid = np.arange(0.0, duration + T_ACT / 2, T_ACT) / duration
+    targets = np.outer(10 * s_grid**3 - 15 * s_grid**4 + 6 * s_grid**5, distance)
+    s = make(targets[0])
+    commands = follow_on_the_tick_grid(s, targets)
+    check_limits(commands)
+    assert distance_to_path(targets, commands).max() < 2e-4  # every target passed within 0.2 mrad (it was 3 mrad)
+    speed = np.linalg.norm(np.diff(commands, axis=0), axis=1) / DT
+    moving = slice(int(0.3 * len(targets) * STEPS_PER_ACTION), int(0.7 * len(targets) * STEPS_PER_ACTION))
+    assert speed[moving].min() > 0.6 * speed.max()  # the profile's own 0.7 there: no slowing for a stop (was 0.36)
+    assert s.at_rest and np.abs(commands[-1] - targets[-1]).max() < 1e-9

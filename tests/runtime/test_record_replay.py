@@ -103,7 +103,7 @@ def servoj_joints(mock, count):
     return [np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]]) for t in texts]
 
 
-def test_round_trip_replay_follows_the_recorded_tool_trajectory_mostly_within_1_mm(recorded, tmp_path):
+def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(recorded, tmp_path):
     from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
 
     from app.runtime.replay import replay_actions, start_joints
@@ -133,12 +133,8 @@ def test_round_trip_replay_follows_the_recorded_tool_trajectory_mostly_within_1_
     rotation = np.array([np.linalg.norm(pin.log3(pin.exp3(recorded_rotation[k]).T @ commanded[i].rotation))
                          for k, i in enumerate(nearest)])  # fmt: skip
     shown = f"{np.round(distance * 1000, 2)} mm"
-    # Issue 15 asks for 1 mm and 0.01 rad everywhere. Measured on the loaded 2-core machine: nearly every recorded
-    # pose lies within 0.1 mm of the commanded path, but a few isolated actions per episode stray 1-3 mm (2 s
-    # demonstrations: up to 9 mm) where the streamer re-plans; so 1 mm holds for 90% of the poses here, and 5 mm
-    # for all (the open part, named in the issue note).
-    assert np.mean(distance < 1e-3) >= 0.9 and distance.max() < 5e-3, shown
-    assert np.mean(rotation < 0.01) >= 0.9 and rotation.max() < 0.05, np.round(rotation, 4)
+    assert distance.max() < 1e-3, shown  # every recorded pose within 1 mm of the path the arm was sent along
+    assert rotation.max() < 0.01, np.round(rotation, 4)
     assert np.linalg.norm(at_rest.translation - actions[-1, :3]) < 1e-3  # the arm at rest at the last action
     assert np.linalg.norm(pin.log3(pin.exp3(actions[-1, 3:6]).T @ at_rest.rotation)) < 0.01
 
