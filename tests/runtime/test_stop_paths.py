@@ -98,6 +98,8 @@ def test_mode_protective_stop_and_tracking_error_stop_the_episode(tmp_path, name
     assert reason.lower() in result.stop_reason.lower(), result.stop_reason
     assert result.faulted and result.duration_s < 5.0
     assert "Stop()" in snapshot["commands"]
+    if name == "tracking error":  # pushed 0.3 rad off its command: Stop() where it is, not dragged back along the plan
+        assert np.abs(np.asarray(snapshot["q"]) - (HOME + 0.3)).max() < 0.03, snapshot["q"]
 
 
 def test_a_stalled_feedback_is_not_reported_as_at_rest(tmp_path):
