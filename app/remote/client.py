@@ -20,6 +20,7 @@ import grpc
 import numpy as np
 
 from app.config import Config
+from app.errors import UserError
 from app.policy.engine import ChunkHandle, InferenceError
 from app.remote import uad_pb2, uad_pb2_grpc
 from app.remote.server import SESSION_KEY
@@ -88,13 +89,31 @@ class RemoteEngine:
         self._stop.clear()
         self.link_error = None
         try:
-            self._stub.Ping(uad_pb2.Heartbeat(sent_unix_ns=time.time_ns()), timeout=r.link_timeout_s,
-                            metadata=self._metadata)  # fmt: skip
+            answer = self._stub.Ping(uad_pb2.Heartbeat(sent_unix_ns=time.time_ns()), timeout=r.link_timeout_s,
+                                     metadata=self._metadata)  # fmt: skip
         except grpc.RpcError as exc:
             self.close()
             raise ConnectionError(f"remote policy {self.address}: {_describe(exc)}") from None
+        refusal = self._contradiction(answer)
+        if refusal:
+            self.close()
+            raise UserError(refusal)
         threading.Thread(target=self._heartbeat, daemon=True, name="remote-heartbeat").start()
         return self
+
+    def _contradiction(self, answer) -> str | None:
+        """Why this robot PC must not use the server's actions, or None: the server's checkpoint (its config,
+        checked against the checkpoint when it loaded, e.g. absolute for a use_relative_actions checkpoint)
+        produces actions of another representation or size than this config converts."""
+        p = self.cfg.policy
+        theirs = answer.action_representation
+        if theirs and theirs != p.action_representation:
+            return (f"remote policy {self.address}: its checkpoint's actions are {theirs}, this config's "
+                    f"policy.action_representation is {p.action_representation}: set it to {theirs}")  # fmt: skip
+        if answer.action_dim and answer.action_dim != p.features.action_dim:
+            return (f"remote policy {self.address}: its actions have {answer.action_dim} values, this config's "
+                    f"policy.features.action_dim is {p.features.action_dim}")  # fmt: skip
+        return None
 
     def close(self, timeout: float = 2.0) -> None:
         """End the session (best effort: a dead link ends it by the server's timeout) and the channel."""

@@ -136,7 +136,10 @@ class UADServicer(uad_pb2_grpc.UADInferenceServicer):
             with self._lock:
                 if self._session == session:
                     self._session = None
-        return uad_pb2.Heartbeat(sent_unix_ns=time.time_ns(), session=session)
+        p = self.cfg.policy
+        return uad_pb2.Heartbeat(sent_unix_ns=time.time_ns(), session=session,
+                                 action_representation=p.action_representation,
+                                 action_dim=p.features.action_dim)  # fmt: skip
 
     def Infer(self, request, context):
         self._admit(context)

@@ -141,3 +141,20 @@ def test_config_names_the_remote_settings():
 
     cfg = load_config(CONFIG_DIR / "sim.yaml", ["policy.remote=127.0.0.1:50051"])
     assert cfg.policy.remote == "127.0.0.1:50051" and cfg.remote.bind == "127.0.0.1:50051"
+
+
+def test_a_robot_pc_that_would_convert_the_server_s_actions_differently_is_refused_in_one_line(remote_cfg, server):
+    """The server's checkpoint decides what its actions are (a use_relative_actions checkpoint's are absolute): a
+    robot PC configured for another representation would add the state to absolute poses; it is refused at
+    connect, before any action, and the server's session is freed for a correct one."""
+    import dataclasses
+
+    from app.errors import UserError
+
+    address, _ = server
+    cfg = client_cfg(remote_cfg, address)
+    absolute = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, action_representation="ee_absolute"))
+    with pytest.raises(UserError, match="its checkpoint's actions are ee_chunk_relative, this config's "
+                                        "policy.action_representation is ee_absolute: set it to ee_chunk_relative"):
+        RemoteEngine(absolute).connect()
+    RemoteEngine(cfg).connect().close()  # the refused one left no session behind
