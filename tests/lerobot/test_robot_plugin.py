@@ -63,6 +63,21 @@ def send_for(robot, action, seconds):
         time.sleep(period)
 
 
+def send_line(robot, controller, obs, actions):
+    """``actions`` actions 2 mm apart along base x, one per action period, then the arm left to settle; the tool's
+    displacement (m) on the controller's side."""
+    period = 1.0 / robot.deployment.policy.action_rate_hz
+    for i in range(1, actions + 1):
+        robot.send_action(pose_action(obs, dx=0.002 * i))
+        time.sleep(period)
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and not robot.stream.drained():
+        robot.stream.flush()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    return tool_of(controller.snapshot()["q"]) - [obs["x_m"], obs["y_m"], obs["z_m"]]
+
+
 def servoj_targets(controller):
     return [c for c in controller.snapshot(100000)["commands"] if c.lower().startswith("servoj")]
 
@@ -96,18 +111,7 @@ def test_actions_move_the_tool_through_the_control_path_without_alarms(robot, co
     obs = robot.get_observation()
     assert set(robot.observation_features) <= set(obs)
     assert obs["front"].shape == (224, 224, 3)
-    start = np.array([obs["x_m"], obs["y_m"], obs["z_m"]])
-    period = 1.0 / robot.deployment.policy.action_rate_hz
-    for i in range(1, 21):  # 2 mm per action along base x
-        robot.send_action(pose_action(obs, dx=0.002 * i))
-        time.sleep(period)
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline and not robot.stream.drained():
-        robot.stream.flush()
-        time.sleep(0.05)
-    time.sleep(0.5)
-    moved = tool_of(controller.snapshot()["q"]) - start
-    assert moved == pytest.approx([0.04, 0.0, 0.0], abs=1e-3)
+    assert send_line(robot, controller, obs, 20) == pytest.approx([0.04, 0.0, 0.0], abs=1e-3)
     assert controller.alarms() == []
     assert robot.stop_reason is None
 
@@ -220,16 +224,6 @@ def test_a_chunk_offered_while_its_slot_is_being_written_is_taken_a_tick_later_n
 
     session.offer_chunk = offer_with_a_preempted_writer
     obs = robot.get_observation()
-    period = 1.0 / robot.deployment.policy.action_rate_hz
-    for i in range(1, 11):  # 2 mm per action along base x: fewer than one chunk, so nothing waits
-        robot.send_action(pose_action(obs, dx=0.002 * i))
-        time.sleep(period)
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline and not robot.stream.drained():
-        robot.stream.flush()
-        time.sleep(0.05)
-    time.sleep(0.5)
+    moved = send_line(robot, controller, obs, 10)  # fewer actions than a chunk holds, so nothing waits
     assert robot.stream.drained() and robot.stop_reason is None
-    assert tool_of(controller.snapshot()["q"]) - [obs["x_m"], obs["y_m"], obs["z_m"]] == pytest.approx(
-        [0.02, 0.0, 0.0], abs=1e-3
-    )
+    assert moved == pytest.approx([0.02, 0.0, 0.0], abs=1e-3)
