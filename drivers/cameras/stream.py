@@ -97,12 +97,11 @@ class CameraStream:
 
     def latest(self) -> tuple[np.ndarray, int]:
         """(newest frame HxWx3 RGB uint8, its capture time in monotonic ns); raises CameraStalled."""
+        now = time.monotonic_ns()
         with self._lock:
             frame, stamp = self._frame, self._stamp_ns
-        age = (time.monotonic_ns() - stamp) / 1e9 if frame is not None else float("inf")
-        if age > self.stale_after_s:
-            detail = f" ({self.error})" if self.error else ""
-            raise CameraStalled(f"camera {self.name}: no new frame for {age:.2f} s{detail}")
+        if frame is None or (now - stamp) / 1e9 > self.stale_after_s:
+            raise CameraStalled(self.stale_reason(now))
         return frame, stamp
 
 
