@@ -197,7 +197,6 @@ class Recorder:
         from app.logging.recorder import EpisodeRecorder
 
         robot, teleop, dataset = self.robot, self.teleop, self.dataset
-        period = 1.0 / self.fps
         start_ns = time.monotonic_ns()
         recorder = None
         if self.cfg.logging.rerun:
@@ -208,8 +207,7 @@ class Recorder:
             recorder.parameters(f"# drag teaching\n\ntask {self.task.name}: {self.task.instruction}\n\n"
                                 f"```yaml\n{dump_yaml(robot.deployment)}```")  # fmt: skip
         frames, ended_by, previous = 0, "time limit", None
-        start = time.monotonic()
-        period_ns, first_frame_ns = int(round(period * 1e9)), time.monotonic_ns()
+        period_ns, first_frame_ns = int(round(1e9 / self.fps)), time.monotonic_ns()
         try:
             for k in range(self.frames_per_episode + 1):
                 frame_ns = first_frame_ns + k * period_ns
@@ -238,7 +236,7 @@ class Recorder:
                 if self.operator.end_requested():
                     ended_by = "operator ended the episode"
                     break
-                elapsed, gripper = time.monotonic() - start, action.get("gripper", 0.0)
+                elapsed, gripper = (time.monotonic_ns() - first_frame_ns) / 1e9, action.get("gripper", 0.0)
                 self.operator.status(f"episode {index}  {elapsed:5.1f} s  frames {frames}  gripper {gripper:.0f}  "
                                      f"({END_KEY} + Enter or Ctrl-C ends it)")  # fmt: skip
         except KeyboardInterrupt:
