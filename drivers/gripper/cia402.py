@@ -138,6 +138,9 @@ class Cia402Gripper:
         self.network = open_network(cfg)
         self.node = BaseNode402(cfg.node_id, load_object_dictionary(cfg))
         self.node.sdo.RESPONSE_TIMEOUT = cfg.reply_timeout_s
+        # Reading the PDO-mapped mode of operation waits for its next PDO (TPDO2, 100 ms in the EDS) for canopen's
+        # 0.2 s; a config that allows its node longer replies (the sim's, for a loaded machine) allows this too.
+        self.node.TIMEOUT_CHECK_TPDO = max(self.node.TIMEOUT_CHECK_TPDO, cfg.reply_timeout_s)
         self.network.add_node(self.node)
         self._lock = threading.Lock()
         self._heartbeat_at: float | None = None  # time.monotonic() of the last heartbeat
