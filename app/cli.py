@@ -374,12 +374,12 @@ def cmd_doctor(args: argparse.Namespace) -> int:
 
 
 def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
-    from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
-
     cfg = load_config(args.config, args.overrides)
     target = Path(args.directory)
     if (target / "model.safetensors").exists() and not args.force:
         raise UserError(f"{target}: already holds a checkpoint; pass --force to overwrite it")
+    from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy  # PyTorch and LeRobot after the cheap checks
+
     stats = None
     if args.dataset:
         from app.policy.tiny import dataset_stats

@@ -9,6 +9,10 @@ class MotionStopped(RuntimeError):
     """A motion was refused or stopped by a safety check or an unreachable target; the message says why."""
 
 
+class InferenceError(RuntimeError):
+    """A chunk that cannot be released (non-finite values, a model failure, a timeout)."""
+
+
 class PolicyLoadError(UserError, RuntimeError):
     """A checkpoint or tokenizer that cannot be used, with a one-line reason."""
 

@@ -11,13 +11,12 @@ from app.config import CONFIG_DIR, load_config
 from app.doctor import check_dashboard, check_feedback
 from drivers.dobot.dashboard import DashboardClient
 from drivers.mock.controller import MockController
-
-CLI = [sys.executable, "-m", "app.cli"]
+from tests.cli import run_cli
 
 
 def run_doctor(config, *args):
-    return subprocess.run([*CLI, "doctor", "--config", str(CONFIG_DIR / config), *args], capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+    """The doctor's logic in-process (the README's `doctor --mock` line runs as printed in test_readme_commands)."""
+    return run_cli("doctor", "--config", CONFIG_DIR / config, *args)
 
 
 def accept_anything():
@@ -112,5 +111,5 @@ def test_a_dashboard_held_by_another_client_is_said_plainly():
 
 
 def test_top_level_help_says_when_to_use_doctor_mock():
-    proc = subprocess.run([*CLI, "--help"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "--help"], capture_output=True, text=True, timeout=60)
     assert "doctor --mock" in proc.stdout and "bringup" in proc.stdout

@@ -24,13 +24,10 @@ import numpy as np
 import torch
 
 from app.config import Config
+from app.errors import InferenceError
 from app.policy.gac import ghost_action_correction
 from app.policy.loading import LoadedPolicy
 from app.policy.uad import ChunkTimes, UADSchedule, sample_chunk
-
-
-class InferenceError(RuntimeError):
-    """A chunk that cannot be released (non-finite values, a model failure, a timeout)."""
 
 
 @dataclass(frozen=True)

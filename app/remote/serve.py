@@ -12,9 +12,7 @@ from app.errors import UserError
 
 
 def serve_command(cfg: Config, args) -> int:
-    from app.policy.loading import load_policy
-    from app.remote.server import check_serving, start_server
-    from app.runtime.session import build_engine
+    from app.remote.serving_checks import check_serving
 
     if cfg.policy.remote:
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, remote=None))  # this is the host
@@ -24,6 +22,10 @@ def serve_command(cfg: Config, args) -> int:
         check_serving(cfg, address, token)  # before the policy load, which takes minutes on a real checkpoint
     except UserError as exc:
         raise UserError(f"serve: {exc}") from None
+    from app.policy.loading import load_policy
+    from app.remote.server import start_server
+    from app.runtime.session import build_engine
+
     loaded = load_policy(cfg.policy)
     engine, parameters = build_engine(cfg, loaded)
     try:

@@ -6,15 +6,13 @@ metadata) and TLS; messages over ``remote.max_message_bytes`` are refused by gRP
 the declared protobuf fields are read: a frame is decoded as JPEG only after its header's size
 was found within its camera's configured size (a small file can declare a huge image), nothing is evaluated.
 
-:func:`check_serving` refuses, in one line, what would serve less safely than it looks: a TLS
-certificate without its key (or the reverse), a non-loopback bind without both TLS and a token, and
-the placeholder token shipped in ``deploy/inference-host/nova-uad.env``.
+``start_server`` applies :func:`app.remote.serving_checks.check_serving` first (TLS halves, non-loopback
+binds, the placeholder token).
 """
 
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import os
 import threading
 import time
@@ -26,12 +24,11 @@ import numpy as np
 import torch
 
 from app.config import Config
-from app.errors import UserError
 from app.policy.engine import InferenceError
 from app.remote import uad_pb2, uad_pb2_grpc
+from app.remote.serving_checks import check_serving
 
 SESSION_KEY = "nova-uad-session"
-PLACEHOLDER_TOKEN = "replace-with-a-long-random-token"  # deploy/inference-host/nova-uad.env as shipped
 # JPEG markers with a frame header (ITU-T T.81 table B.1): SOF0..SOF15 except DHT, JPG and DAC
 SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD9)})  # TEM, RSTn, SOI: no length field
@@ -180,32 +177,6 @@ class UADServicer(uad_pb2_grpc.UADInferenceServicer):
             if handle.model_actions is not None:
                 part.model_actions.CopyFrom(matrix(np.asarray(handle.model_actions)))
             yield part
-
-
-def _is_loopback(address: str) -> bool:
-    host = address.rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False  # a host name: whatever it resolves to, not known to be loopback
-
-
-def check_serving(cfg: Config, address: str, token: str | None) -> None:
-    """Refuse, in one line, settings under which serving would be less safe than it looks."""
-    r = cfg.remote
-    if bool(r.tls_cert) != bool(r.tls_key):
-        have, lack = ("remote.tls_cert", "remote.tls_key") if r.tls_cert else ("remote.tls_key", "remote.tls_cert")
-        raise UserError(f"{have} is set without {lack}: TLS needs both, and serving plaintext instead is refused")
-    if token == PLACEHOLDER_TOKEN:
-        raise UserError(f"{r.token_env} is the placeholder token shipped in deploy/inference-host/nova-uad.env; "
-                        "set a long random one (e.g. `openssl rand -hex 32`) on both hosts")  # fmt: skip
-    if not _is_loopback(address):
-        missing = [what for what, ok in (("TLS (remote.tls_cert and remote.tls_key)", r.tls_cert),
-                                         (f"a token ({r.token_env})", token)) if not ok]  # fmt: skip
-        if missing:
-            raise UserError(f"{address} is not a loopback address: {' and '.join(missing)} required to serve on it")
 
 
 def _credentials_or_none(cfg: Config):

@@ -26,9 +26,8 @@ import pinocchio as pin
 from app.config import Config, FeatureMapping, dump_yaml
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
-from app.errors import StopSignal
+from app.errors import InferenceError, StopSignal
 from app.logging.recorder import EpisodeRecorder, action_names
-from app.policy.engine import InferenceError
 from app.runtime.controller_process import ControllerProcess, connect_and_enable
 from app.runtime.gripper_worker import GripperWorker
 from app.runtime.servo_loop import ServoLoop, joint_logger

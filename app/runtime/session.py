@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 from app.config import Config
 from app.errors import UserError
-from app.policy.engine import EngineSettings, InferenceEngine
 from app.runtime.timeline import ChunkTiming
 from app.runtime.tune_u import (
     BLOCKING_THRESHOLD_MS,
@@ -20,6 +20,9 @@ from app.runtime.tune_u import (
     store_cached,
     tune_u,
 )
+
+if TYPE_CHECKING:  # the policy stack (torch, LeRobot) loads only where an engine is built
+    from app.policy.engine import InferenceEngine
 
 
 def synthetic_observation(cfg: Config, seed: int = 0) -> dict:
@@ -38,6 +41,8 @@ def synthetic_observation(cfg: Config, seed: int = 0) -> dict:
 
 def tune_num_urgent(cfg: Config, loaded, trials: int = 5) -> TuneResult:
     """Measure tail blocking for U = 1..S-1 with the real engine on this device (no arm motion)."""
+    from app.policy.engine import EngineSettings, InferenceEngine
+
     obs = synthetic_observation(cfg)
 
     engines: dict[int, InferenceEngine] = {}
@@ -92,6 +97,7 @@ def resolve_num_urgent(cfg: Config, loaded, log=print) -> int:
 
 def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None = None, log=print):
     """(engine, parameters) for the config's mode; ``sleeping=(t_vlm_s, t_d_s)`` uses the sleeping stand-in."""
+    from app.policy.engine import EngineSettings, InferenceEngine
     from app.runtime.sleeping_engine import SleepingEngine
 
     u = cfg.uad

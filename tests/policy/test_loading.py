@@ -10,6 +10,7 @@ import pytest
 
 from app.config import FeatureMapping, StateComponent
 from app.policy.loading import PolicyLoadError, load_policy
+from tests.cli import run_cli
 
 
 def test_from_pretrained_of_saved_tiny_checkpoint_works_offline(tiny_policy_cfg, monkeypatch):
@@ -81,23 +82,8 @@ def test_cli_make_tiny_policy_and_bench(tmp_path):
     assert (out / "model.safetensors").exists() and (out / "tokenizer").is_dir()
     again = subprocess.run([*run, "make-tiny-policy", str(out)], capture_output=True, text=True, timeout=120)
     assert again.returncode != 0 and "--force" in again.stderr and "Traceback" not in again.stderr
-    bench = subprocess.run(
-        [
-            *run,
-            "bench",
-            "inference",
-            "--repeats",
-            "2",
-            "--json",
-            "--checkpoint",
-            str(out),
-            "--tokenizer",
-            str(out / "tokenizer"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    bench = run_cli("bench", "inference", "--repeats", "2", "--json", "--checkpoint", out, "--tokenizer",
+                    out / "tokenizer")  # in-process: the same command, without a second PyTorch import
     assert bench.returncode == 0, bench.stderr
     result = json.loads(bench.stdout)
     assert [r["mode"].split()[0] for r in result["modes"]] == ["vanilla", "vanilla", "uad"]
@@ -105,7 +91,5 @@ def test_cli_make_tiny_policy_and_bench(tmp_path):
     assert [r["expert_passes"] for r in result["modes"]] == [10, 1, 10]
     assert all(r["expert_passes_as_expected"] for r in result["modes"]) and result["interleaved"]
     assert result["modes"][0]["step_overhead_ms"] == 0 and result["modes"][0]["step_ratio"] == 1
-    missing = subprocess.run(
-        [*run, "bench", "inference", "--checkpoint", str(tmp_path / "nope")], capture_output=True, text=True
-    )
+    missing = run_cli("bench", "inference", "--checkpoint", tmp_path / "nope")
     assert missing.returncode != 0 and missing.stderr.startswith("error: ") and "Traceback" not in missing.stderr

@@ -8,8 +8,6 @@ action's pose layout.
 import dataclasses
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pinocchio as pin
@@ -22,6 +20,7 @@ from app.control.kinematics import Nova2Kinematics
 from app.policy.engine import EngineSettings, InferenceEngine
 from app.policy.loading import PolicyLoadError, load_policy
 from app.policy.tiny import make_tiny_policy, tiny_stats
+from tests.cli import run_cli
 from tests.policy.conftest import observation
 
 POSE = slice(0, 6)  # the sim layout: x y z rx ry rz, then the gripper (index 6, excluded: absolute)
@@ -133,10 +132,9 @@ def test_a_saved_pipeline_that_disagrees_with_config_json_is_refused(relative_di
 
 
 def test_the_cli_refuses_the_sim_default_for_it_in_one_line(relative_dir, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "episode", "--mock", "--seconds", "1", "--runs-dir",
-                           str(tmp_path), "--set", f"policy.checkpoint_dir={relative_dir}",
-                           "--set", f"policy.tokenizer_dir={relative_dir / 'tokenizer'}"],
-                          capture_output=True, text=True, timeout=180, cwd=tmp_path)  # fmt: skip
+    proc = run_cli("episode", "--mock", "--seconds", "1", "--runs-dir", tmp_path,
+                   "--set", f"policy.checkpoint_dir={relative_dir}",
+                   "--set", f"policy.tokenizer_dir={relative_dir / 'tokenizer'}", cwd=tmp_path)  # fmt: skip
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "use_relative_actions" in proc.stderr and "policy.action_representation: ee_absolute" in proc.stderr
