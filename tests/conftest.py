@@ -28,3 +28,11 @@ def sim_config():
 def tiny_dir(tmp_path_factory, sim_config):
     """A tiny pi0.5 saved the way a real checkpoint is (the repository's models/ may not exist yet)."""
     return make_tiny_policy(tmp_path_factory.mktemp("tiny-pi05"), sim_config)
+
+
+@pytest.fixture(scope="session")
+def calibrated_copy(tmp_path_factory):
+    """The README's doctor, bring-up and calibration lines, run once as printed in a copy of the repository."""
+    from tests.readme import run_readme_chain
+
+    return run_readme_chain(tmp_path_factory.mktemp("readme"))

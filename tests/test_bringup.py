@@ -1,8 +1,6 @@
 """`nova-uad bringup` end to end on the mock, and its steps against the mock's firmware and buttons."""
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 import yaml
@@ -13,11 +11,11 @@ from drivers.dobot.arm import NovaArm
 from drivers.mock.controller import MockController, MockSettings
 
 
-def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "bringup", "--mock", "--calibration-dir", str(tmp_path)],
-                          capture_output=True, text=True, timeout=180)  # fmt: skip
+def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(calibrated_copy):
+    # The README's `bringup --mock` line, run once as printed in the suite's calibrated copy.
+    proc = calibrated_copy.result("bringup")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    record = yaml.safe_load((tmp_path / "nova2-sim.bringup.yaml").read_text())
+    record = yaml.safe_load((calibrated_copy.calibration_dir / "nova2-sim.bringup.yaml").read_text())
     assert record["passed"] and record["robot_id"] == "nova2-sim"
     steps = record["steps"]
     assert steps["identity"]["robot_type"] == 101
@@ -27,7 +25,7 @@ def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(tmp_path):
     assert all(abs(m["measured_deg"] - 2.0) < 0.2 for m in steps["joint_moves"]["moves"])
     assert steps["servoj_t"]["smallest_t_s"] == 0.004  # the sim emulates firmware v4.6
     assert steps["gripper"]["checked"] and steps["gripper"]["status_updates"] >= 3
-    assert not list(tmp_path.glob(".*"))  # written atomically: no temporary left behind
+    assert not list(calibrated_copy.calibration_dir.glob(".*"))  # written atomically: no temporary left behind
 
 
 class InProcess:

@@ -1,73 +1,26 @@
-"""The README's doctor, bring-up and calibration commands, run on the mock exactly as printed.
-
-They run in a copy of the repository (code and configs, a fresh tiny checkpoint), because the
-calibration tools and `bringup` write into `configs/calibration/` by design; afterwards the
-overlay they wrote must hold the mock scene's ground truth and a mock episode must run with it.
+"""The README's doctor, bring-up and calibration commands, run on the mock exactly as printed (tests/readme.py
+runs them once per session, in a copy of the repository); afterwards the overlay they wrote must hold the mock
+scene's ground truth and a mock episode must run with it.
 """
 
-import re
-import shlex
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-import pytest
 import yaml
 
-from app.config import REPO_ROOT, load_config
+from app.config import load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.mock.scene import HOME, WRIST_TOOL_T_CAM, base_T_front_camera, camera_matrix
-
-SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/bringup.py)": 1,
-            "Calibration (calibration/)": 8}  # fmt: skip
-# What the operator types: the home pose confirmed; on the mock, workspace corners placed around home.
-CORNERS = (HOME + [0.5, -0.3, 0.5, 0, 0, 0], HOME + [-0.5, 0.4, -0.5, 0, 0, 0])
-OPERATOR_INPUT = {
-    "calibrate home": "y\n",
-    "calibrate workspace": "".join(f"q {' '.join(map(str, q))}\n" for q in CORNERS) + "done\n",
-}
+from tests.readme import readme_commands
 
 
-def readme_commands() -> list[str]:
-    """Each `nova-uad ... --mock` line of the sections' sh blocks, as printed (comment and all)."""
-    text = (REPO_ROOT / "README.md").read_text()
-    commands = []
-    for title, expected in SECTIONS.items():
-        section = text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
-        lines = [line for block in re.findall(r"```sh\n(.*?)```", section, re.DOTALL) for line in block.splitlines()]
-        found = [line for line in lines if re.match(r"(\.venv/bin/)?nova-uad ", line) and "--mock" in line]
-        assert len(found) == expected, f"README section {title!r}: expected {expected} mock commands, got {found}"
-        commands += found
-    return commands
-
-
-def argv(line: str) -> list[str]:
-    words = shlex.split(line, comments=True)
-    assert words[0] in ("nova-uad", ".venv/bin/nova-uad")
-    return [sys.executable, "-m", "app.cli", *words[1:]]
-
-
-@pytest.fixture(scope="module")
-def repo_copy(tmp_path_factory):
-    from app.policy.tiny import make_tiny_policy
-
-    copy = tmp_path_factory.mktemp("readme") / "nova-uad"
-    shutil.copytree(REPO_ROOT, copy, ignore=shutil.ignore_patterns(".venv", ".git", "models", "runs", "__pycache__",
-                                                                   "*.egg-info", ".*_cache"))  # fmt: skip
-    for path in (copy / "configs" / "calibration").iterdir():
-        if path.name != "README.md":
-            path.unlink()  # start from an uncalibrated robot
-    make_tiny_policy(copy / "models" / "tiny-pi05", load_config(copy / "configs" / "sim.yaml"))
-    return copy
-
-
-def test_readme_doctor_bringup_and_calibration_commands_run_on_the_mock_as_printed(repo_copy):
-    for line in readme_commands():
-        stdin = next((text for key, text in OPERATOR_INPUT.items() if f" {key} " in f"{line} "), None)
-        proc = subprocess.run(argv(line), cwd=repo_copy, input=stdin, capture_output=True, text=True, timeout=300)
+def test_readme_doctor_bringup_and_calibration_commands_run_on_the_mock_as_printed(calibrated_copy):
+    repo_copy = calibrated_copy.root
+    assert list(calibrated_copy.results) == readme_commands()
+    for line, proc in calibrated_copy.results.items():
         assert proc.returncode == 0, f"{line}\n{proc.stdout}\n{proc.stderr}"
         assert "Traceback" not in proc.stderr
 

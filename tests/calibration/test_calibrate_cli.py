@@ -12,6 +12,7 @@ from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.mock.scene import HOME, camera_matrix
 from tests.drivers.test_cameras import fake_tree
+from tests.readme import CORNERS
 
 CLI = [sys.executable, "-m", "app.cli", "calibrate"]
 SIM = str(CONFIG_DIR / "sim.yaml")
@@ -27,13 +28,14 @@ def loaded(tmp_path):
     return load_config(SIM, calibration_dir=tmp_path)
 
 
-def test_intrinsics_without_moving_the_arm_counts_distinct_views_at_the_configured_size(tmp_path):
+def test_intrinsics_without_moving_the_arm_counts_distinct_views_at_the_configured_size(calibrated_copy):
+    # The README's `calibrate intrinsics --mock --camera front` line (15 views by default), run once as printed.
     # On the mock a hand waves the board; before, the still board gave 10 counted views and 1 kept.
-    intr = calibrate(tmp_path, "intrinsics", "--mock", "--camera", "front", "--views", "8")
+    intr = calibrated_copy.result("calibrate intrinsics --mock --camera front")
     assert intr.returncode == 0, intr.stderr
-    assert "view 8/8" in intr.stdout and "over 8 views" in intr.stdout
+    assert "view 15/15" in intr.stdout and "over 15 views" in intr.stdout
     assert "captured at 640x480, camera front is configured at 224x224: intrinsics scaled" in intr.stdout
-    cal = loaded(tmp_path).camera_calibration["front"]
+    cal = loaded(calibrated_copy.calibration_dir).camera_calibration["front"]
     assert (cal.width, cal.height) == (224, 224)
     assert np.allclose(cal.camera_matrix, camera_matrix(224, 224), atol=0.5) and cal.rms_px < 0.5
 
@@ -47,14 +49,16 @@ def corners_script(*corners):
     return "".join(f"q {' '.join(map(str, q))}\n" for q in corners) + "done\n"
 
 
-def test_home_is_printed_and_confirmed_and_the_workspace_must_hold_it(tmp_path):
+def test_home_is_printed_and_confirmed_and_the_workspace_must_hold_it(tmp_path, calibrated_copy):
     declined = calibrate(tmp_path, "home", "--mock", stdin="n\n")
     assert declined.returncode != 0 and "not confirmed" in declined.stderr
     assert "current joints [0.0, 0.0, -1.5708, 0.0, 1.5708, 0.0] rad" in declined.stdout
     assert not (tmp_path / "nova2-sim.yaml").exists()
-    home = calibrate(tmp_path, "home", "--mock", stdin="y\n")
+    # Confirmed ("y") and a box around home: the README's `calibrate home` and `calibrate workspace` lines, run once
+    # as printed in the suite's calibrated copy with the corners tests/readme.py types.
+    home = calibrated_copy.result("calibrate home")
     assert home.returncode == 0, home.stderr
-    assert np.allclose(loaded(tmp_path).robot.home_joints_rad, HOME, atol=1e-6)
+    assert np.allclose(loaded(calibrated_copy.calibration_dir).robot.home_joints_rad, HOME, atol=1e-6)
     # Before, this box was written although it leaves the home pose out: the next episode faulted at once.
     outside = calibrate(
         tmp_path,
@@ -63,13 +67,13 @@ def test_home_is_printed_and_confirmed_and_the_workspace_must_hold_it(tmp_path):
         stdin=corners_script(HOME + [0.5, 0.3, 0.4, 0, 0, 0], HOME + [-0.5, -0.1, -0.5, 0, 0, 0]),
     )
     assert outside.returncode != 0 and "does not contain the tool at the home pose" in outside.stderr
-    a = HOME + [0.5, -0.3, 0.5, 0, 0, 0]
-    b = HOME + [-0.5, 0.4, -0.5, 0, 0, 0]
-    ws = calibrate(tmp_path, "workspace", "--mock", stdin=corners_script(a, b))
+    a, b = CORNERS
+    ws = calibrated_copy.result("calibrate workspace")
     assert ws.returncode == 0, ws.stderr
-    kin = Nova2Kinematics()
+    calibrated = loaded(calibrated_copy.calibration_dir)
+    kin = Nova2Kinematics(calibrated.robot.tool_offset)  # the copy's `calibrate tcp` line ran before this one
     pa, pb = kin.fk(a).translation, kin.fk(b).translation
-    box = np.array(loaded(tmp_path).safety.workspace_box_m)
+    box = np.array(calibrated.safety.workspace_box_m)
     assert np.allclose(box[0], np.minimum(pa, pb) + 0.02, atol=1e-4)
     assert np.allclose(box[1], np.maximum(pa, pb) - 0.02, atol=1e-4)
 

@@ -15,6 +15,7 @@ from lerobot_teleoperator_nova2_drag import Nova2Drag, Nova2DragConfig
 from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.mock.controller import HandScript, MockController, MockSettings
+from tests.headroom import TIMING_HEADROOM
 
 NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
 SCRIPT = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s=1.2, delay_s=0.2,
@@ -47,7 +48,8 @@ def test_drag_teaching_commands_nothing_and_the_teleoperator_follows_the_hand(tm
     with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad), hand=SCRIPT)) as mock:
         ports = {"feedback_port": mock.feedback_port}
         robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, calibration_dir=tmp_path, drag=True,
-                                            overrides=["robot.connect_timeout_s=1.0"], **ports))  # fmt: skip
+                                            overrides=["robot.connect_timeout_s=1.0", *TIMING_HEADROOM],
+                                            **ports))  # fmt: skip
         teleop = Nova2Drag(Nova2DragConfig(calibration_dir=tmp_path, **ports))
         robot.connect()
         try:

@@ -15,6 +15,7 @@ from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from app.runtime.action_stream import StreamStopped
 from drivers.mock.controller import MockController, MockSettings
+from tests.headroom import TIMING_HEADROOM
 
 STATE = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
 
@@ -29,7 +30,8 @@ def controller():
 @pytest.fixture
 def robot(controller, tmp_path):
     config = DobotNova2Config(dashboard_port=controller.dashboard_port, feedback_port=controller.feedback_port,
-                              calibration_dir=tmp_path, overrides=["robot.connect_timeout_s=1.0"])  # fmt: skip
+                              calibration_dir=tmp_path,
+                              overrides=["robot.connect_timeout_s=1.0", *TIMING_HEADROOM])  # fmt: skip
     robot = DobotNova2(config)
     robot.connect()
     yield robot

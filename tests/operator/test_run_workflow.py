@@ -15,9 +15,11 @@ from app.config import CONFIG_DIR
 from app.logging.records import RunDir
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
+from tests.cli import run_cli
 
 CLI = [sys.executable, "-m", "app.cli"]
-BASE = [*CLI, "run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
+RUN = ["run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
+BASE = [*CLI, *RUN]
 
 
 SIM_CAMERAS = (
@@ -33,6 +35,7 @@ def last_line(text):
 def test_scripted_operator_runs_two_labelled_episodes(tmp_path):
     # reset Enter, label s + note, reset Enter, label f + empty note
     script = "\ns\nlooked good\n\nf\n\n"
+    # A subprocess: the first episode of a process is its warm-up, and this one is the process's first.
     proc = subprocess.run([*BASE, "--episodes", "2", "--time-limit-s", "2", "--runs-dir", str(tmp_path)],
                           input=script, capture_output=True, text=True, timeout=240)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -50,8 +53,7 @@ def test_scripted_operator_runs_two_labelled_episodes(tmp_path):
 
 def test_operator_can_end_an_episode_and_discards_do_not_count(tmp_path):
     script = "\ne\nd\n\n\ns\n\n"  # end the first early, discard it; the second runs to its limit
-    proc = subprocess.run([*BASE, "--episodes", "1", "--time-limit-s", "3", "--runs-dir", str(tmp_path)],
-                          input=script, capture_output=True, text=True, timeout=240)  # fmt: skip
+    proc = run_cli(*RUN, "--episodes", "1", "--time-limit-s", "3", "--runs-dir", tmp_path, stdin=script)
     assert proc.returncode == 0, proc.stderr
     records = RunDir.open(last_line(proc.stdout).removeprefix("run directory: ")).episodes()
     assert [r["label"] for r in records] == ["discard", "success"]
@@ -75,8 +77,7 @@ def test_killed_run_resumes_without_losing_or_duplicating(tmp_path):
     proc.wait(10)
     before = RunDir.open(run_dir).episodes()
     assert 1 <= len(before) <= 2
-    resumed = subprocess.run([*CLI, "run", "--resume", str(run_dir), "--non-interactive", "--sleeping-policy",
-                              "--time-limit-s", "2"], capture_output=True, text=True, timeout=240)  # fmt: skip
+    resumed = run_cli("run", "--resume", run_dir, "--non-interactive", "--sleeping-policy", "--time-limit-s", "2")
     assert resumed.returncode == 0, resumed.stderr
     after = RunDir.open(run_dir).episodes()
     assert [r["index"] for r in after] == [0, 1, 2]
@@ -144,18 +145,16 @@ def test_a_run_from_a_config_with_relative_paths_resumes_from_any_directory(tmp_
     shutil.copytree(tiny_dir, lab / "tiny")
     (lab / "my.yaml").write_text(f"extends: {CONFIG_DIR / 'sim.yaml'}\n"
                                  "policy: {checkpoint_dir: tiny, tokenizer_dir: tiny/tokenizer}\n")  # fmt: skip
-    first = subprocess.run([*CLI, "run", "--task", "button", "--mock", "--config", "../lab/my.yaml", "--episodes", "1",
-                            "--time-limit-s", "2", "--non-interactive"], cwd=here, capture_output=True, text=True,
-                           timeout=300)  # fmt: skip
+    first = run_cli("run", "--task", "button", "--mock", "--config", "../lab/my.yaml", "--episodes", "1",
+                    "--time-limit-s", "2", "--non-interactive", cwd=here)  # fmt: skip
     assert first.returncode == 0, first.stdout + first.stderr
     assert f"policy loaded from {lab / 'tiny'}" in first.stdout
     run_dir = Path(last_line(first.stdout).removeprefix("run directory: "))
     assert run_dir.parent == here / "runs"  # runs/ of the current directory
     written = yaml.safe_load((run_dir / "config.yaml").read_text())["policy"]
     assert (written["checkpoint_dir"], written["tokenizer_dir"]) == (str(lab / "tiny"), str(lab / "tiny" / "tokenizer"))
-    resumed = subprocess.run([*CLI, "run", "--resume", str(run_dir), "--episodes", "2", "--time-limit-s", "2",
-                              "--non-interactive"], cwd=elsewhere, capture_output=True, text=True,
-                             timeout=300)  # fmt: skip
+    resumed = run_cli("run", "--resume", run_dir, "--episodes", "2", "--time-limit-s", "2", "--non-interactive",
+                      cwd=elsewhere)  # fmt: skip
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert [r["index"] for r in RunDir.open(run_dir).episodes()] == [0, 1]
     assert not list(elsewhere.iterdir())  # nothing written where it was resumed from

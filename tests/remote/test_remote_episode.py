@@ -26,19 +26,21 @@ def episode(cfg, tmp_path, seconds, during=None):
 def test_link_delay_enters_aal_and_a_cut_link_stops_the_arm(remote_cfg, server, tmp_path):
     address, _ = server
     base = dataclasses.replace(remote_cfg, safety=dataclasses.replace(remote_cfg.safety, inference_stall_s=2.0))
-    direct = episode(client_cfg(base, address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 2.0)
-    proxy = DelayProxy(address, delay_s=0.02)
+    direct = episode(client_cfg(base, address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 3.0)
+    # 50 ms each way: a round trip well above what the tiny model's chunk time varies by on a loaded machine
+    # (with 20 ms, +1.8 ms of AAL was once measured against the 2 ms asserted below)
+    delay_s = 0.05
+    proxy = DelayProxy(address, delay_s=delay_s)
     try:
-        delayed = episode(client_cfg(base, proxy.address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 2.0)
+        delayed = episode(client_cfg(base, proxy.address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 3.0)
     finally:
         proxy.close()
+    round_trip_ms = 2 * delay_s * 1000
     assert direct.stop_reason == delayed.stop_reason == "time limit", (direct.stop_reason, delayed.stop_reason)
-    assert delayed.network_ms >= 36 and delayed.network_ms > direct.network_ms + 30, (
-        direct.network_ms,
-        delayed.network_ms,
-    )
-    # the first action of every chunk waits for the round trip: at least 40 ms more per chunk of 10 actions
-    assert delayed.aal_ms >= direct.aal_ms + 0.5 * 40 / 10, (direct.aal_ms, delayed.aal_ms)
+    assert delayed.network_ms >= 0.9 * round_trip_ms, delayed.network_ms
+    assert delayed.network_ms > direct.network_ms + 0.75 * round_trip_ms, (direct.network_ms, delayed.network_ms)
+    # the first action of every chunk waits for the round trip: a round trip more per chunk of 10 actions
+    assert delayed.aal_ms >= direct.aal_ms + 0.5 * round_trip_ms / 10, (direct.aal_ms, delayed.aal_ms)
 
     proxy = DelayProxy(address, delay_s=0.0)
     try:

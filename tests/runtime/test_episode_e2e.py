@@ -23,6 +23,7 @@ def sim_cfg(**sets):
         "safety.camera_stale_s=1.0",
         "safety.feedback_stale_s=0.3",
         "controller.stall_periods=10",  # 80 ms: headroom for a loaded 2-core machine; the default is 2
+        "controller.max_consecutive_overruns=25",  # the same headroom; the overrun tests set their own limit
         "uad.num_urgent=2",
         *[f"{k}={v}" for k, v in sets.items()],
     ]

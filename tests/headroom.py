@@ -1,0 +1,13 @@
+"""Timing headroom for tests that check where the arm goes, not the servo loop's timing.
+
+On a loaded 2-core machine (the suite's own subprocesses, the mock's child, CI) a tick, a feedback packet or a
+ServoJ reply can be late through no fault of the code under test. Such a test raises these allowances so that it
+cannot fail on an overrun it did not cause. Tests of timing faults cause theirs on purpose and keep the sim's
+values; no safety limit (joint, speed, box, table, tracking) is among these.
+"""
+
+TIMING_HEADROOM = [
+    "controller.max_consecutive_overruns=25",  # sim/base: 3 (a tick later than 1.5 periods, 25 in a row: 0.3 s)
+    "safety.feedback_stale_s=1.0",  # sim: 0.2 s
+    "robot.servoj_reply_timeout_s=0.5",  # sim: 0.2 s
+]

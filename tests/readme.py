@@ -1,0 +1,82 @@
+"""The README's doctor, bring-up and calibration command lines, run once per test session exactly as printed.
+
+They run in a copy of the repository (code and configs, a fresh tiny checkpoint), because the calibration
+tools and `bringup` write into `configs/calibration/` by design. The copy they leave is the one calibrated
+sim robot of the suite: `test_readme_commands` checks it against the mock scene's ground truth, and the
+tests of bring-up and calibration read their commands' results from it instead of running them again.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from app.config import REPO_ROOT, load_config
+from drivers.mock.scene import HOME
+
+SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/bringup.py)": 1,
+            "Calibration (calibration/)": 8}  # fmt: skip
+# What the operator types: the home pose confirmed; on the mock, workspace corners placed around home.
+CORNERS = (HOME + [0.5, -0.3, 0.5, 0, 0, 0], HOME + [-0.5, 0.4, -0.5, 0, 0, 0])
+OPERATOR_INPUT = {
+    "calibrate home": "y\n",
+    "calibrate workspace": "".join(f"q {' '.join(map(str, q))}\n" for q in CORNERS) + "done\n",
+}
+
+
+def readme_commands() -> list[str]:
+    """Each `nova-uad ... --mock` line of the sections' sh blocks, as printed (comment and all)."""
+    text = (REPO_ROOT / "README.md").read_text()
+    commands = []
+    for title, expected in SECTIONS.items():
+        section = text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
+        lines = [line for block in re.findall(r"```sh\n(.*?)```", section, re.DOTALL) for line in block.splitlines()]
+        found = [line for line in lines if re.match(r"(\.venv/bin/)?nova-uad ", line) and "--mock" in line]
+        assert len(found) == expected, f"README section {title!r}: expected {expected} mock commands, got {found}"
+        commands += found
+    return commands
+
+
+def argv(line: str) -> list[str]:
+    words = shlex.split(line, comments=True)
+    assert words[0] in ("nova-uad", ".venv/bin/nova-uad")
+    return [sys.executable, "-m", "app.cli", *words[1:]]
+
+
+@dataclass
+class CalibratedCopy:
+    """The repository copy after the README's lines, and each line's finished process."""
+
+    root: Path
+    results: dict[str, subprocess.CompletedProcess]
+
+    @property
+    def calibration_dir(self) -> Path:
+        return self.root / "configs" / "calibration"
+
+    def result(self, command: str) -> subprocess.CompletedProcess:
+        """The one README line that starts with ``nova-uad <command>``."""
+        (line,) = [line for line in self.results if re.match(rf"(\.venv/bin/)?nova-uad {command}( |$)", line)]
+        return self.results[line]
+
+
+def run_readme_chain(base: Path) -> CalibratedCopy:
+    from app.policy.tiny import make_tiny_policy
+
+    copy = base / "nova-uad"
+    shutil.copytree(REPO_ROOT, copy, ignore=shutil.ignore_patterns(".venv", ".git", "models", "runs", "__pycache__",
+                                                                   "*.egg-info", ".*_cache"))  # fmt: skip
+    for path in (copy / "configs" / "calibration").iterdir():
+        if path.name != "README.md":
+            path.unlink()  # start from an uncalibrated robot
+    make_tiny_policy(copy / "models" / "tiny-pi05", load_config(copy / "configs" / "sim.yaml"))
+    results = {}
+    for line in readme_commands():
+        stdin = next((text for key, text in OPERATOR_INPUT.items() if f" {key} " in f"{line} "), None)
+        results[line] = subprocess.run(argv(line), cwd=copy, input=stdin, capture_output=True, text=True, timeout=300)
+    return CalibratedCopy(copy, results)
