@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 from app.config import CONFIG_DIR
+from tests.cli import run_cli
 
 
 def test_standalone_mock_serves_doctor_and_stops_on_ctrl_c():
@@ -17,23 +18,9 @@ def test_standalone_mock_serves_doctor_and_stops_on_ctrl_c():
         m = re.search(r"dashboard 127\.0\.0\.1:(\d+) feedback 127\.0\.0\.1:(\d+)", line)
         assert m, line
         dash, fb = m.groups()
-        doctor = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "app.cli",
-                "doctor",
-                "--config",
-                str(CONFIG_DIR / "sim.yaml"),
-                "--set",
-                f"robot.dashboard_port={dash}",
-                "--set",
-                f"robot.feedback_port={fb}",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        # the doctor in-process: the standalone mock is the executable under test here
+        doctor = run_cli("doctor", "--config", CONFIG_DIR / "sim.yaml", "--set", f"robot.dashboard_port={dash}",
+                         "--set", f"robot.feedback_port={fb}")  # fmt: skip
         assert f"PASS  robot dashboard: 127.0.0.1:{dash} answers RobotMode()" in doctor.stdout
         assert f"PASS  robot feedback: 127.0.0.1:{fb}: valid packet, robot type 101" in doctor.stdout
     finally:

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 from app.remote.client import RemoteEngine
+from tests.cli import run_cli
 from tests.policy.conftest import observation
 from tests.remote.conftest import client_cfg
 
@@ -34,11 +35,8 @@ def test_serve_command_serves_until_ctrl_c(remote_cfg, tmp_path):
 def test_tune_u_writes_an_overlay(remote_cfg, tmp_path):
     ckpt = remote_cfg.policy.checkpoint_dir
     out = tmp_path / "tuned.yaml"
-    proc = subprocess.run(
-        [sys.executable, "-m", "app.cli", "tune-u", "--output", str(out), "--trials", "2", "--set",
-         f"policy.checkpoint_dir={ckpt}", "--set", f"policy.tokenizer_dir={ckpt}/tokenizer"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    proc = run_cli("tune-u", "--output", out, "--trials", "2", "--set", f"policy.checkpoint_dir={ckpt}",
+                   "--set", f"policy.tokenizer_dir={ckpt}/tokenizer")  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "U=1: mean tail blocking" in proc.stdout and out.exists()
     from app.config import load_config

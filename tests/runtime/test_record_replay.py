@@ -16,6 +16,7 @@ from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.dobot.feedback import FeedbackClient
 from drivers.mock.controller import MockController, MockSettings
+from tests.cli import run_cli
 
 CLI = [sys.executable, "-m", "app.cli"]
 NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
@@ -226,7 +227,7 @@ def test_the_operator_discards_one_episode_and_keeps_the_next(tmp_path):
     command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "1", "--dataset-root", str(root),
                "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "1"]  # fmt: skip
     # reset Enter, keep? n; reset Enter, keep? Enter (yes)
-    proc = subprocess.run(command, input="\nn\n\n\n", capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = run_cli(*command[len(CLI) :], stdin="\nn\n\n\n", cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "episode 0 discarded" in proc.stdout and "episode 1 saved as the dataset's episode 0 (1 of 1)" in proc.stdout
     assert "reset: " + "Put the button" in proc.stdout and "keep this episode? [Y/n]" in proc.stdout
@@ -248,8 +249,7 @@ def test_a_tiny_checkpoint_takes_its_statistics_from_the_recorded_dataset(record
 
     root, _, _ = recorded
     out = tmp_path / "tiny"
-    proc = subprocess.run([*CLI, "make-tiny-policy", str(out), "--dataset", str(root), "--repo-id", REPO_ID],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = run_cli("make-tiny-policy", out, "--dataset", root, "--repo-id", REPO_ID)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     stats = LeRobotDataset(REPO_ID, root=root).meta.stats
     saved = load_file(str(out / "policy_postprocessor_step_0_unnormalizer_processor.safetensors"))
@@ -258,6 +258,7 @@ def test_a_tiny_checkpoint_takes_its_statistics_from_the_recorded_dataset(record
     cfg = load_config(CONFIG_DIR / "sim.yaml", [f"policy.checkpoint_dir={out}", f"policy.tokenizer_dir={out}/tokenizer",
                                                 "policy.action_representation=ee_absolute"])  # fmt: skip
     load_policy(dataclasses.replace(cfg.policy))
+    # A subprocess: what LeRobot itself prints on the way (its torchcodec fallback) is part of the one-line check.
     wrong = subprocess.run([*CLI, "make-tiny-policy", str(tmp_path / "other"), "--dataset", str(root), "--repo-id",
                             REPO_ID, "--set", "policy.features.state=[{name: joint_positions, size: 6, unit: rad}]"],
                            capture_output=True, text=True, timeout=300)  # fmt: skip
