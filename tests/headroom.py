@@ -11,3 +11,5 @@ TIMING_HEADROOM = [
     "safety.feedback_stale_s=1.0",  # sim: 0.2 s
     "robot.servoj_reply_timeout_s=0.5",  # sim: 0.2 s
 ]
+
+TIMING_HEADROOM_ARGS = [arg for setting in TIMING_HEADROOM for arg in ("--set", setting)]  # for a CLI command

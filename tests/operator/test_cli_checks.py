@@ -11,6 +11,7 @@ import pytest
 from app.config import CONFIG_DIR
 from app.logging.records import RunDir
 from tests.cli import run_cli
+from tests.headroom import TIMING_HEADROOM_ARGS
 
 CLI = [sys.executable, "-m", "app.cli"]
 SIM = str(CONFIG_DIR / "sim.yaml")
@@ -53,7 +54,8 @@ def test_config_and_task_errors_come_before_torch_and_lerobot_are_imported(tmp_p
 
 def test_piped_progress_then_resume_takes_episodes_in_all_and_refuses_contradictions(tmp_path):
     run = run_cli("run", "--task", "button", "--mock", "--sleeping-policy", "--config", SIM, "--episodes", "1",
-                  "--time-limit-s", "3", "--runs-dir", tmp_path, "--non-interactive")  # fmt: skip
+                  "--time-limit-s", "3", "--runs-dir", tmp_path, "--non-interactive",
+                  *TIMING_HEADROOM_ARGS)  # fmt: skip
     assert run.returncode == 0, run.stderr
     # Piped (not a terminal): progress lines instead of a silent episode.
     assert re.search(r"^episode 0 +\d+\.\d s  chunks \d+  AAL", run.stdout, re.MULTILINE), run.stdout

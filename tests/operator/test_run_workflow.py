@@ -16,9 +16,11 @@ from app.logging.records import RunDir
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
 from tests.cli import run_cli
+from tests.headroom import TIMING_HEADROOM_ARGS
 
 CLI = [sys.executable, "-m", "app.cli"]
-RUN = ["run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml")]
+RUN = ["run", "--task", "button", "--mock", "--sleeping-policy", "--config", str(CONFIG_DIR / "sim.yaml"),
+       *TIMING_HEADROOM_ARGS]
 BASE = [*CLI, *RUN]
 
 
@@ -146,7 +148,7 @@ def test_a_run_from_a_config_with_relative_paths_resumes_from_any_directory(tmp_
     (lab / "my.yaml").write_text(f"extends: {CONFIG_DIR / 'sim.yaml'}\n"
                                  "policy: {checkpoint_dir: tiny, tokenizer_dir: tiny/tokenizer}\n")  # fmt: skip
     first = run_cli("run", "--task", "button", "--mock", "--config", "../lab/my.yaml", "--episodes", "1",
-                    "--time-limit-s", "2", "--non-interactive", cwd=here)  # fmt: skip
+                    "--time-limit-s", "2", "--non-interactive", *TIMING_HEADROOM_ARGS, cwd=here)  # fmt: skip
     assert first.returncode == 0, first.stdout + first.stderr
     assert f"policy loaded from {lab / 'tiny'}" in first.stdout
     run_dir = Path(last_line(first.stdout).removeprefix("run directory: "))

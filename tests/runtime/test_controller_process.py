@@ -15,6 +15,7 @@ from app.runtime.fault_bench import controller_children
 from app.runtime.servo_loop import Fault, ServoLoop
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
+from tests.headroom import TIMING_HEADROOM_ARGS
 from tests.runtime.test_episode_e2e import run_episode, sim_cfg
 
 NOVA_UAD = str(Path(sys.executable).parent / "nova-uad")
@@ -71,7 +72,7 @@ def test_main_process_killed_the_controller_brakes_sends_stop_and_exits(tmp_path
                 "--runs-dir", str(tmp_path), "--set", f"robot.dashboard_port={mock.dashboard_port}",
                 "--set", f"robot.feedback_port={mock.feedback_port}", "--set", "uad.num_urgent=2",
                 "--set", "safety.feedback_stale_s=0.3", "--set", "safety.camera_stale_s=1.0",
-                "--set", "controller.stall_periods=10"]  # fmt: skip
+                "--set", "controller.stall_periods=10", *TIMING_HEADROOM_ARGS]  # fmt: skip
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
         try:
             deadline = time.monotonic() + 90

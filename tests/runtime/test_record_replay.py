@@ -17,6 +17,7 @@ from app.control.kinematics import Nova2Kinematics
 from drivers.dobot.feedback import FeedbackClient
 from drivers.mock.controller import MockController, MockSettings
 from tests.cli import run_cli
+from tests.headroom import TIMING_HEADROOM_ARGS
 
 CLI = [sys.executable, "-m", "app.cli"]
 NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
@@ -26,7 +27,8 @@ REPO_ID = "local/nova2-button"
 
 def record(root, runs, episodes=2, **kwargs):
     command = [*CLI, "record", "--task", "button", "--mock", "--episodes", str(episodes), "--non-interactive",
-               "--dataset-root", str(root), "--runs-dir", str(runs), "--time-limit-s", str(SECONDS)]  # fmt: skip
+               "--dataset-root", str(root), "--runs-dir", str(runs), "--time-limit-s", str(SECONDS),
+               *TIMING_HEADROOM_ARGS]  # fmt: skip
     return subprocess.run(command, capture_output=True, text=True, timeout=300, **kwargs)
 
 
@@ -182,7 +184,8 @@ def test_sigterm_during_an_episode_leaves_a_valid_dataset_with_the_kept_episodes
 
     root = tmp_path / "dataset"
     command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "3", "--non-interactive",
-               "--dataset-root", str(root), "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "2"]  # fmt: skip
+               "--dataset-root", str(root), "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "2",
+               *TIMING_HEADROOM_ARGS]  # fmt: skip
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     lines = []
     deadline = time.monotonic() + 240
@@ -225,7 +228,7 @@ def test_the_operator_discards_one_episode_and_keeps_the_next(tmp_path):
 
     root = tmp_path / "dataset"
     command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "1", "--dataset-root", str(root),
-               "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "1"]  # fmt: skip
+               "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "1", *TIMING_HEADROOM_ARGS]  # fmt: skip
     # reset Enter, keep? n; reset Enter, keep? Enter (yes)
     proc = run_cli(*command[len(CLI) :], stdin="\nn\n\n\n", cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -18,6 +18,7 @@ from drivers.dobot.dashboard import ReplyTimeoutError
 from drivers.mock.controller import MockController, MockSettings
 from drivers.mock.process import MockProcess
 from tests.drivers.conftest import robot_cfg
+from tests.headroom import TIMING_HEADROOM_ARGS
 from tests.runtime.test_episode_e2e import assert_stopped, run_episode, sim_cfg
 
 NOVA_UAD = str(Path(sys.executable).parent / "nova-uad")
@@ -172,7 +173,7 @@ def episode_process(mock_process, tmp_path, seconds=30):
             str(seconds), "--runs-dir", str(tmp_path), "--set", f"robot.dashboard_port={mock_process.dashboard_port}",
             "--set", f"robot.feedback_port={mock_process.feedback_port}", "--set", "uad.num_urgent=2",
             "--set", "safety.feedback_stale_s=0.3", "--set", "safety.camera_stale_s=1.0",
-            "--set", "controller.stall_periods=10"]  # fmt: skip
+            "--set", "controller.stall_periods=10", *TIMING_HEADROOM_ARGS]  # fmt: skip
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
 
 
