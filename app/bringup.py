@@ -21,6 +21,7 @@ the simulator plays the operator (it presses the E-stop and the drag button) and
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from datetime import UTC, datetime
 from importlib.metadata import version
@@ -39,6 +40,7 @@ SETTLE_S = 0.5
 SERVOJ_T_CANDIDATES_S = (0.1, 0.05, 0.03, 0.02, 0.016, 0.012, 0.008, 0.004)  # reference: [0.02 | 0.004, 3600]
 OPERATOR_TIMEOUT_S = 60.0  # for a press the operator was asked to make
 MOCK_TIMEOUT_S = 5.0
+MOCK_BUTTON_HOLD_S = 1.0  # the simulated hand holds the drag button as the instruction asks
 GRIPPER_TIMEOUT_S = 5.0
 
 
@@ -161,23 +163,29 @@ def step_drag_button(arm, cfg: Config, guide: Guide) -> dict:
             guide.say("  not checked: this mock has no arm buttons")
             return {"checked": False, "why": "the mock has no arm buttons"}
 
-    def hold_and_release():
+    def hold_and_release():  # the simulated hand, in the background: a real one holds while the app watches
         guide.mock.call("set_button", "drag", True)
-        time.sleep(0.3)
+        time.sleep(MOCK_BUTTON_HOLD_S)
         guide.mock.call("set_button", "drag", False)
 
+    hand = threading.Thread(target=hold_and_release, name="mock-hand", daemon=True)
     guide.act("press the drag button on the arm's end, hold it about a second, release it (hold the arm: it may "
-              "become hand-guided)", hold_and_release)  # fmt: skip
-    _wait_for(arm, lambda r: int(r["DragButtonSignal"]) == 1, guide.timeout_s, "the drag button pressed (byte 1032)")
-    high_since = time.monotonic()
-    drag_mode = False
-    deadline = high_since + guide.timeout_s
-    while int((record := _record(arm))["DragButtonSignal"]) == 1:
-        drag_mode |= bool(record["DragStatus"])
-        if time.monotonic() > deadline:
-            raise StepFailed("the drag button signal did not go back to 0")
-        time.sleep(0.005)
-    high_s = time.monotonic() - high_since
+              "become hand-guided)", hand.start)  # fmt: skip
+    try:
+        _wait_for(arm, lambda r: int(r["DragButtonSignal"]) == 1, guide.timeout_s,
+                  "the drag button pressed (byte 1032)")  # fmt: skip
+        high_since = time.monotonic()
+        drag_mode = False
+        deadline = high_since + guide.timeout_s
+        while int((record := _record(arm))["DragButtonSignal"]) == 1:
+            drag_mode |= bool(record["DragStatus"])
+            if time.monotonic() > deadline:
+                raise StepFailed("the drag button signal did not go back to 0")
+            time.sleep(0.005)
+        high_s = time.monotonic() - high_since
+    finally:
+        if hand.ident is not None:
+            hand.join()  # the mock's connection is free again before anything else calls it
     kind = "a level (high while held)" if high_s > 0.1 else "a pulse"
     if drag_mode or bool(_record(arm)["DragStatus"]):
         arm.stop_drag()

@@ -1,7 +1,8 @@
 """The README's doctor, bring-up and calibration command lines, run once per test session exactly as printed.
 
 They run in a copy of the repository (code and configs, a fresh tiny checkpoint), because the calibration
-tools and `bringup` write into `configs/calibration/` by design. The copy they leave is the one calibrated
+tools and `bringup` write into `configs/calibration/` by design; the copy's `configs/sim.yaml` takes the timing
+headroom of tests/headroom.py. The copy they leave is the one calibrated
 sim robot of the suite: `test_readme_commands` checks it against the mock scene's ground truth, and the
 tests of bring-up and calibration read their commands' results from it instead of running them again.
 """
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from app.config import REPO_ROOT, load_config
 from drivers.mock.scene import HOME
+from tests.headroom import with_headroom
 
 SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/bringup.py)": 1,
             "Calibration (calibration/)": 8}  # fmt: skip
@@ -74,6 +76,7 @@ def run_readme_chain(base: Path) -> CalibratedCopy:
     for path in (copy / "configs" / "calibration").iterdir():
         if path.name != "README.md":
             path.unlink()  # start from an uncalibrated robot
+    with_headroom(copy / "configs" / "sim.yaml")  # these lines check calibration, not timing
     make_tiny_policy(copy / "models" / "tiny-pi05", load_config(copy / "configs" / "sim.yaml"))
     results = {}
     for line in readme_commands():

@@ -1,6 +1,7 @@
 """`nova-uad bringup` end to end on the mock, and its steps against the mock's firmware and buttons."""
 
 import dataclasses
+import time
 
 import pytest
 import yaml
@@ -69,6 +70,23 @@ def test_drag_button_is_seen_pressed_and_released(arm_on_mock):
     result = step_drag_button(arm, cfg, Guide(InProcess(mock), say=lambda _: None))
     assert result["checked"] and result["seen_pressed"] and result["seen_released"]
     assert result["signal"] in ("level", "pulse")
+
+
+class LateObserver(Guide):
+    """A guide whose process is preempted for 50 ms right after each physical action (a loaded machine)."""
+
+    def act(self, instruction, on_mock):
+        super().act(instruction, on_mock)
+        time.sleep(0.05)
+
+
+@pytest.mark.skipif(not hasattr(MockController, "set_button"), reason="needs the mock's arm buttons")
+def test_the_simulated_hand_holds_the_drag_button_while_the_app_watches(arm_on_mock):
+    # Before: the mock's hand pressed and released within the action, before the step looked, so the press was
+    # seen only when no new packet had arrived yet ("did not see the drag button pressed" in `bringup --mock`).
+    cfg, arm, mock = arm_on_mock
+    result = step_drag_button(arm, cfg, LateObserver(InProcess(mock), say=lambda _: None))
+    assert result["seen_pressed"] and result["seen_released"] and result["signal"] == "level"
 
 
 class NoHands:

@@ -19,6 +19,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,8 +27,10 @@ import torch
 from app.config import Config
 from app.errors import InferenceError
 from app.policy.gac import ghost_action_correction
-from app.policy.loading import LoadedPolicy
 from app.policy.uad import ChunkTimes, UADSchedule, sample_chunk
+
+if TYPE_CHECKING:  # the sleeping stand-in imports this module without LeRobot
+    from app.policy.loading import LoadedPolicy
 
 
 @dataclass(frozen=True)

@@ -24,13 +24,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
-from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
-from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from app.policy.per_token_time import enable_per_token_time
+if TYPE_CHECKING:
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+# LeRobot (and the per-token time built on it) is imported in the functions that run the model: the schedule and
+# the chunk times below load without it, so that the sleeping stand-in (which shares them through the engine)
+# starts without LeRobot's import.
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,9 @@ def _time_grid(bsize: int, horizon: int, num_urgent: int, t_urgent: float, t_tai
 @torch.no_grad()
 def encode_prefix(policy: PI05Policy, batch: dict[str, torch.Tensor]):
     """Run the VLM over images and prompt once; returns (prefix_pad_masks, past_key_values)."""
+    from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
     model = policy.model
     images, img_masks = policy._preprocess_images(batch)
     tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
@@ -137,6 +143,10 @@ def sample_chunk(
     synchronize), while the tail is still to be computed. ``times`` (optional) is filled in; a
     caller that pre-processed the observation passes one whose ``start_ns`` it already set.
     """
+    from lerobot.utils.constants import ACTION, OBS_LANGUAGE_TOKENS
+
+    from app.policy.per_token_time import enable_per_token_time
+
     policy.eval()
     enable_per_token_time(policy)
     model = policy.model
