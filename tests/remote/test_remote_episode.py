@@ -3,6 +3,7 @@
 import dataclasses
 import threading
 
+from app.remote.server import start_server
 from app.runtime.episode import EpisodeRunner, connect_hardware
 from app.runtime.session import SimWorld, build_engine
 from tests.remote.conftest import DelayProxy, client_cfg
@@ -24,7 +25,7 @@ def episode(cfg, tmp_path, seconds, during=None):
 
 
 def test_link_delay_enters_aal_and_a_cut_link_stops_the_arm(remote_cfg, server, tmp_path):
-    address, _ = server
+    address, engine = server
     base = dataclasses.replace(remote_cfg, safety=dataclasses.replace(remote_cfg.safety, inference_stall_s=2.0))
     direct = episode(client_cfg(base, address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 3.0)
     # 50 ms each way: a round trip well above what the tiny model's chunk time varies by on a loaded machine
@@ -42,11 +43,15 @@ def test_link_delay_enters_aal_and_a_cut_link_stops_the_arm(remote_cfg, server, 
     # the first action of every chunk waits for the round trip: a round trip more per chunk of 10 actions
     assert delayed.aal_ms >= direct.aal_ms + 0.5 * round_trip_ms / 10, (direct.aal_ms, delayed.aal_ms)
 
-    proxy = DelayProxy(address, delay_s=0.0)
+    # The cut link on a server of its own: once (1 run in 4) the server above still held the delayed
+    # episode's session when this one connected ("another robot session is active"); see the note.
+    second, port = start_server(remote_cfg, engine, "127.0.0.1:0")
+    proxy = DelayProxy(f"127.0.0.1:{port}", delay_s=0.0)
     try:
         cut = episode(client_cfg(base, proxy.address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 8.0,
                       during=proxy.cut)  # fmt: skip
     finally:
         proxy.close()
+        second.stop(grace=0).wait()
     assert cut.faulted and cut.stopped_at_rest and cut.duration_s < 6.0, (cut.stop_reason, cut.duration_s)
     assert "lost" in cut.stop_reason or "stalled" in cut.stop_reason, cut.stop_reason
