@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_calibration_arguments(sub)
 
-    from drivers.gripper.cli import add_arguments as add_gripper_arguments
+    from app.commands.gripper import add_arguments as add_gripper_arguments
 
     add_gripper_arguments(sub)
 
@@ -368,7 +368,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from app.doctor import run_doctor
+    from app.commands.doctor import run_doctor
 
     return run_doctor(load_config(args.config, args.overrides), args.mock, args.timeout_s)
 
@@ -391,20 +391,20 @@ def cmd_make_tiny_policy(args: argparse.Namespace) -> int:
 
 
 def cmd_episode(args: argparse.Namespace) -> int:
-    from app.runtime.cli_commands import run_episode_command
+    from app.commands.episode import run_episode_command
 
     overrides = list(args.overrides) + ([f"uad.mode={args.mode}"] if args.mode else [])
     return run_episode_command(load_config(args.config, overrides), args)
 
 
 def cmd_tune_u(args: argparse.Namespace) -> int:
-    from app.runtime.cli_commands import run_tune_u_command
+    from app.commands.episode import run_tune_u_command
 
     return run_tune_u_command(load_config(args.config, args.overrides), args)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.runtime.operator import run_task_command
+    from app.commands.run import run_task_command
 
     if not args.task and not args.resume:
         raise UserError("run needs --task NAME (or --resume RUN); nova-uad tasks lists the tasks")
@@ -412,13 +412,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from app.runtime.record import run_record_command
+    from app.commands.record import run_record_command
 
     return run_record_command(args)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from app.runtime.replay import run_replay_command
+    from app.commands.replay import run_replay_command
 
     return run_replay_command(args)
 
@@ -486,7 +486,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.remote.serve import serve_command
+    from app.commands.serve import serve_command
 
     return serve_command(load_config(args.config, args.overrides), args)
 
@@ -498,13 +498,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_gripper(args: argparse.Namespace) -> int:
-    from drivers.gripper.cli import run
+    from app.commands.gripper import run
 
     return run(args)
 
 
 def cmd_bringup(args: argparse.Namespace) -> int:
-    from app.bringup import run_bringup
+    from app.commands.bringup import run_bringup
 
     return run_bringup(load_config(args.config, args.overrides, calibration_dir=args.calibration_dir), args)
 
@@ -517,37 +517,37 @@ def cmd_mock(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.bench == "driver":
-        from drivers.dobot.bench import main_driver_bench
+        from app.benches.driver import main_driver_bench
 
         return main_driver_bench(args)
     if args.bench == "faults":
         from pathlib import Path
 
-        from app.runtime.fault_bench import main_fault_bench
+        from app.benches.faults import main_fault_bench
 
         return main_fault_bench(args, Path(args.config))
     if args.bench == "safety":
-        from app.control.safety_properties import run_all
+        from app.benches.safety import run_all
 
         return 1 if run_all(args.examples, args.margin_examples) else 0
     cfg = load_config(args.config, args.overrides)
     if args.bench == "remote":
-        from app.remote.bench import main_remote_bench
+        from app.benches.remote import main_remote_bench
 
         return main_remote_bench(args, cfg)
     if args.bench == "servo":
-        from app.runtime.servo_bench import main_servo_bench
+        from app.benches.servo import main_servo_bench
 
         return main_servo_bench(args, cfg)
     if args.bench == "latency":
-        from app.runtime.bench import main_latency_bench
+        from app.benches.latency import main_latency_bench
 
         return main_latency_bench(args, cfg)
     if args.bench == "control":
-        from app.control.bench import main_control_bench
+        from app.benches.control import main_control_bench
 
         return main_control_bench(args, cfg)
-    from app.policy.bench import main_bench
+    from app.benches.inference import main_bench
 
     return main_bench(args, cfg)
 
@@ -575,6 +575,11 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.stand_in = None
+    if getattr(args, "sleeping_policy", False):
+        from app.benches.sleeping_engine import SleepingStandIn
+
+        args.stand_in = SleepingStandIn()
     if args.command in MOVING_COMMANDS:
         import signal
 
@@ -582,6 +587,9 @@ def main(argv: list[str] | None = None) -> int:
 
         for sig in (signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, raise_stop_signal)
+        # Ctrl-C is a controlled stop even where the parent ignored SIGINT (a shell's background job, where
+        # Python would otherwise leave it ignored): a SIGINT sent to a moving arm is never lost.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, UserError) as exc:

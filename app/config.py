@@ -15,7 +15,9 @@ Validation never touches the network.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import ipaddress
+import json
 import math
 import os
 import re
@@ -27,15 +29,25 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+from pydantic import ConfigDict, TypeAdapter, ValidationError
+
+from drivers.config_fields import in_range as _check
+
+# The drivers' config types, re-exported: the app names every config type through this module.
+from drivers.dobot.config import MIN_SERVO_PERIOD_S as MIN_SERVO_PERIOD_S
+from drivers.dobot.config import Payload as Payload
+from drivers.dobot.config import RobotConfig as RobotConfig
+from drivers.dobot.config import ToolOffset as ToolOffset
+from drivers.dobot.config import Vec3 as Vec3
+from drivers.dobot.config import Vec6 as Vec6
+from drivers.gripper.config import CanopenGripperConfig as CanopenGripperConfig
+from drivers.gripper.config import GripperConfig as GripperConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "sim.yaml"
 URDF_PATH = REPO_ROOT / "drivers" / "dobot" / "nova2.urdf"
 JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
-
-# Smallest ServoJ `t` each firmware generation accepts (reference: dobot-nova2.md, ServoJ).
-MIN_SERVO_PERIOD_S = {"v3": 0.02, "v4": 0.02, "v4.6": 0.004}
 
 # Keys a calibration overlay may set; anything else in such a file is refused.
 CALIBRATION_KEYS = (
@@ -47,63 +59,12 @@ CALIBRATION_KEYS = (
 CALIBRATION_META_KEYS = ("calibration",)
 
 
+# How pydantic validates a config (see _build): strict, no unknown keys, finite numbers, no empty strings.
+STRICT_JSON = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, str_min_length=1)
+
+
 class ConfigError(ValueError):
     """A config problem, with a one-line message for the operator."""
-
-
-def _check(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
-    """Field metadata: an inclusive (or, for lo, open) numeric range for the value or each element."""
-    return {"range": (lo, hi, lo_open)}
-
-
-Vec3 = tuple[float, float, float]
-Vec6 = tuple[float, float, float, float, float, float]
-
-
-@dataclass(frozen=True)
-class ToolOffset:
-    translation_m: Vec3 = (0.0, 0.0, 0.0)
-    rotation_axis_angle_rad: Vec3 = (0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class Payload:
-    mass_kg: float = field(default=0.0, metadata=_check(0.0, 2.0))
-    center_of_mass_m: Vec3 = (0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class RobotConfig:
-    id: str = "nova2"
-    address: str = "127.0.0.1"
-    firmware: Literal["v3", "v4", "v4.6"] = "v4.6"
-    dashboard_port: int = field(default=29999, metadata=_check(0, 65535))
-    feedback_port: int = field(default=30004, metadata=_check(0, 65535))
-    # V3 firmware only: motion commands (ServoJ, MovJ) go to this port.
-    motion_port: int = field(default=30003, metadata=_check(0, 65535))
-    connect_timeout_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
-    reply_timeout_s: float = field(default=1.0, metadata=_check(0.0, 60.0, lo_open=True))
-    # ServoJ is answered at once with its queue id: a reply later than this (a few servo periods) is a
-    # fault, so a slow controller cannot hold the servo loop and its watchdogs for reply_timeout_s.
-    servoj_reply_timeout_s: float = field(default=0.032, metadata=_check(0.001, 1.0))
-    joint_limits_rad: tuple[tuple[float, float], ...] = (
-        (-6.28, 6.28),
-        (-3.14, 3.14),
-        (-2.79, 2.79),
-        (-6.28, 6.28),
-        (-6.28, 6.28),
-        (-6.28, 6.28),
-    )
-    max_velocity_rad_s: Vec6 = field(default=(1.57,) * 6, metadata=_check(0.0, 3.5, lo_open=True))
-    max_acceleration_rad_s2: Vec6 = field(default=(4.0,) * 6, metadata=_check(0.0, 50.0, lo_open=True))
-    max_jerk_rad_s3: Vec6 = field(default=(40.0,) * 6, metadata=_check(0.0, 2000.0, lo_open=True))
-    # Also the ServoJ `t` sent with every command.
-    servo_period_s: float = field(default=0.008, metadata=_check(0.004, 0.1))
-    servoj_aheadtime: float = field(default=50.0, metadata=_check(20.0, 100.0))
-    servoj_gain: float = field(default=500.0, metadata=_check(200.0, 1000.0))
-    home_joints_rad: Vec6 = (0.0, 0.0, -1.5707963267948966, 0.0, 1.5707963267948966, 0.0)
-    tool_offset: ToolOffset = ToolOffset()
-    payload: Payload = Payload()
 
 
 @dataclass(frozen=True)
@@ -114,42 +75,6 @@ class CameraConfig:
     width: int = field(default=640, metadata=_check(16, 4096))
     height: int = field(default=480, metadata=_check(16, 4096))
     fps: int = field(default=30, metadata=_check(1, 240))
-
-
-@dataclass(frozen=True)
-class CanopenGripperConfig:
-    """A CiA 402 gripper through ``canopen``: its EDS/DCF and how the app drives it.
-
-    Open and close are fractions of the stroke (0 closed, 1 open) between the raw positions
-    ``stroke_raw`` (default: the software position limits 0x607D read from the node); speed is a
-    fraction of the max profile velocity 0x607F, force a fraction of the rated torque (the
-    ``force_index`` object in per mille, CiA 402's 0x6072 max torque unless the vendor names another).
-    """
-
-    eds_file: str = str(REPO_ROOT / "drivers" / "gripper" / "generic_cia402_gripper.eds")  # the bundled generic EDS
-    heartbeat_period_s: float = field(default=0.05, metadata=_check(0.001, 65.0))  # written to the node's 0x1017
-    heartbeat_timeout_s: float = field(default=0.25, metadata=_check(0.0, 65.0, lo_open=True))
-    stroke_raw: tuple[int, int] | None = None  # [closed, open] raw positions; null: 0x607D [min, max]
-    speed_fraction: float = field(default=1.0, metadata=_check(0.0, 1.0, lo_open=True))
-    force_fraction: float = field(default=0.5, metadata=_check(0.0, 1.0, lo_open=True))
-    force_index: int = field(default=0x6072, metadata=_check(0x2000, 0x6FFF))
-    holding_statusword_bit: int = field(default=11, metadata=_check(0, 15))  # set while an object is held
-
-
-@dataclass(frozen=True)
-class GripperConfig:
-    kind: Literal["canopen", "tool_do", "none"] = "none"
-    can_interface: str = "virtual"
-    can_channel: str = "nova-uad-gripper"
-    can_bitrate: int = field(default=1_000_000, metadata=_check(10_000, 1_000_000))
-    node_id: int = field(default=1, metadata=_check(1, 127))
-    # Longest wait for an SDO answer or a set-point acknowledge, and the oldest status PDO accepted.
-    reply_timeout_s: float = field(default=0.1, metadata=_check(0.0, 5.0, lo_open=True))
-    tool_do_index: int = field(default=1, metadata=_check(1, 2))  # kind tool_do: which tool output closes it
-    canopen: CanopenGripperConfig = CanopenGripperConfig()
-
-    def eds_path(self) -> Path:
-        return Path(absolute_path(self.canopen.eds_file))
 
 
 def _validate_gripper(g: GripperConfig, refuse) -> None:
@@ -329,6 +254,8 @@ class LoggingConfig:
 
 @dataclass(frozen=True)
 class Config:
+    __pydantic_config__ = STRICT_JSON  # applies to every dataclass inside it too
+
     robot: RobotConfig = RobotConfig()
     cameras: tuple[CameraConfig, ...] = ()
     gripper: GripperConfig = GripperConfig()
@@ -523,7 +450,7 @@ def load_config(
         key, value = parse_override(text)
         data = _merge(data, _anchor_paths(_nest(key, value), Path.cwd()), origins, "--set")
 
-    cfg = _build(Config, data, "", origins, str(path.resolve()))
+    cfg = _build(data, origins, str(path.resolve()))
     calibrated = tuple(sorted(k for k, source in origins.items() if cal_path is not None and source == str(cal_path)))
     cfg = dataclasses.replace(cfg, cameras=_bound_cameras(cfg), sources=tuple(sorted(set(origins.values()))),
                               calibrated=calibrated)  # fmt: skip
@@ -627,11 +554,6 @@ def _describe(tp: Any) -> str:
     return str(tp)
 
 
-def _fail(origins: dict, default_src: str, path: str, value: Any, allowed: str) -> typing.NoReturn:
-    src = _source_of(origins, path, default_src)
-    raise ConfigError(f"{src}: {path}: bad value {value!r}; expected {allowed}")
-
-
 def _source_of(origins: dict, path: str, default_src: str) -> str:
     """The file (or --set) that set ``path`` or its nearest parent."""
     probe = path
@@ -642,100 +564,139 @@ def _source_of(origins: dict, path: str, default_src: str) -> str:
     return default_src
 
 
-def _convert(tp: Any, value: Any, path: str, origins: dict, src: str, meta: dict | None = None) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, path + ".", origins, src)
-    if origin is Literal:
-        if value not in typing.get_args(tp) or isinstance(value, bool) != any(
-            isinstance(a, bool) for a in typing.get_args(tp)
-        ):
-            _fail(origins, src, path, value, _describe(tp))
-        return value
-    if tp is type(None):
-        if value is not None:
-            _fail(origins, src, path, value, "null")
-        return None
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if type(None) in args and len(args) == 2:  # Optional: a non-null value keeps its precise error
-            return None if value is None else _convert(args[0], value, path, origins, src, meta)
-        for arg in args:
-            try:
-                return _convert(arg, value, path, origins, src, meta)
-            except ConfigError:
-                continue
-        _fail(origins, src, path, value, _describe(tp))
-    if tp is bool:
-        if not isinstance(value, bool):
-            _fail(origins, src, path, value, "true or false")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            _fail(origins, src, path, value, "an integer")
-        _check_range(value, path, origins, src, meta)
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            _fail(origins, src, path, value, "a number")
-        value = float(value)
-        if not math.isfinite(value):
-            _fail(origins, src, path, value, "a finite number")
-        _check_range(value, path, origins, src, meta)
-        return value
-    if tp is str:
-        if not isinstance(value, str) or not value:
-            _fail(origins, src, path, value, "a non-empty string")
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            _fail(origins, src, path, value, _describe(tp))
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{path}[{i}]", origins, src, meta) for i, v in enumerate(value))
-        if len(value) != len(args):
-            _fail(origins, src, path, value, f"a list of exactly {len(args)} items")
-        return tuple(_convert(a, v, f"{path}[{i}]", origins, src, meta) for i, (a, v) in enumerate(zip(args, value)))
-    if origin is dict:
-        kt, vt = typing.get_args(tp)
-        if not isinstance(value, dict):
-            _fail(origins, src, path, value, "a mapping")
-        return {
-            _convert(kt, k, f"{path}.{k}", origins, src): _convert(vt, v, f"{path}.{k}", origins, src)
-            for k, v in value.items()
-        }
-    raise TypeError(f"unsupported config type {tp!r} at {path}")
+# Type coercion is pydantic's: the merged YAML data, as JSON, validated in strict mode against the frozen
+# dataclasses (a YAML list is a JSON array for a tuple; no string becomes a number, no number a bool, no
+# float an integer). Its first error becomes one line naming the source, the key, the value as written and
+# what is allowed; the ranges in the fields' metadata are checked on the result.
+_UNSUPPORTED = "\x00unsupported"  # stands in for a YAML value JSON has no form for (a date, bytes, a set)
+_ABSENT = object()
 
 
-def _check_range(value: float, path: str, origins: dict, src: str, meta: dict | None) -> None:
-    if not meta or "range" not in meta:
-        return
-    lo, hi, lo_open = meta["range"]
-    bad = (lo is not None and (value <= lo if lo_open else value < lo)) or (hi is not None and value > hi)
-    if bad:
-        left = "(" if lo_open else "["
-        src_name = _source_of(origins, path, src)
-        raise ConfigError(f"{src_name}: {path}: value {value!r} out of range; allowed {left}{lo}, {hi}]")
+@functools.cache
+def _adapter() -> TypeAdapter:
+    return TypeAdapter(Config)
 
 
-def _build(cls: type, data: Any, prefix: str, origins: dict, src: str):
-    path = prefix.rstrip(".") or "<top level>"
+def _as_json(value: Any, tp: Any, path: str, origins: dict, src: str) -> Any:
+    """``value`` in JSON's terms. A mapping key that is not a string is refused here, as an unknown key of a
+    dataclass or a bad name in a mapping of names (JSON would make it a string)."""
+    while _is_optional(tp):
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, (list, tuple)):
+        args = typing.get_args(tp) if typing.get_origin(tp) is tuple else ()
+        items = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else [*args, *[Any] * len(value)]
+        return [_as_json(v, item, f"{path}[{i}]", origins, src) for i, (v, item) in enumerate(zip(value, items))]
+    if isinstance(value, dict):
+        hints = typing.get_type_hints(tp) if dataclasses.is_dataclass(tp) else {}
+        of_names = typing.get_args(tp)[1] if typing.get_origin(tp) is dict else Any
+        out = {}
+        for key, v in value.items():
+            full = f"{path}.{key}" if path else str(key)
+            if not isinstance(key, str):
+                if dataclasses.is_dataclass(tp):
+                    raise _refusal({"type": "unexpected_keyword_argument", "loc": (key,)}, {}, origins, src, tp, path)
+                raise _bad(origins, src, full, key, "a non-empty string")
+            out[key] = _as_json(v, hints.get(key, Any) if hints else of_names, full, origins, src)
+        return out
+    return {_UNSUPPORTED: repr(value)}
+
+
+def _is_optional(tp: Any) -> bool:
+    args = typing.get_args(tp)
+    return typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in args and len(args) == 2
+
+
+def _refusal(error: dict, data: Any, origins: dict, src: str, tp: Any = None, path: str = "") -> ConfigError:
+    """pydantic's ``error`` as the one-line ConfigError: the type and the value as written are found by
+    walking the dataclasses and the data along the error's location (from ``tp`` at ``path``)."""
+    kind, loc = error["type"], error["loc"]
+    tp, value, parent = tp or Config, data, ""
+    for i, part in enumerate(loc):
+        last = i == len(loc) - 1
+        while _is_optional(tp):  # a non-null value keeps the precise error of its type
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):
+            break  # the value fits none of the union's types
+        key = part
+        if dataclasses.is_dataclass(tp):
+            full = f"{path}.{key}" if path else str(key)
+            if kind == "unexpected_keyword_argument" and last:
+                if part == _UNSUPPORTED:
+                    break
+                allowed = ", ".join(f.name for f in dataclasses.fields(tp) if f.name not in INTERNAL_FIELDS)
+                return ConfigError(
+                    f"{_source_of(origins, full, src)}: {full}: unknown key; allowed keys here: {allowed}"
+                )
+            parent, path = path, full
+            tp = typing.get_type_hints(tp)[part]
+            value = value.get(part, _ABSENT) if isinstance(value, dict) else _ABSENT
+        elif typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            fixed = not (len(args) == 2 and args[1] is Ellipsis)
+            if fixed and kind == "missing" and last:
+                return _bad(origins, src, path, value, f"a list of exactly {len(args)} items")
+            tp = args[part] if fixed else args[0]
+            value = value[part] if isinstance(value, list) and part < len(value) else _ABSENT
+            parent, path = path, f"{path}[{part}]"
+        elif typing.get_origin(tp) is dict:
+            if i + 1 < len(loc) and loc[i + 1] == "[key]":
+                return _bad(origins, src, f"{path}.{key}", key, "a non-empty string")
+            tp = typing.get_args(tp)[1]
+            value = value.get(part, _ABSENT) if isinstance(value, dict) else _ABSENT
+            parent, path = path, f"{path}.{key}"
+        else:
+            break
+    while _is_optional(tp):
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+    if kind == "missing":
+        return ConfigError(f"{_source_of(origins, parent, src)}: {path}: missing required key")
+    if kind == "too_long" and typing.get_origin(tp) is tuple:
+        return _bad(origins, src, path, value, f"a list of exactly {len(typing.get_args(tp))} items")
+    allowed = {"finite_number": "a finite number", "string_type": "a non-empty string",
+               "string_too_short": "a non-empty string"}.get(kind) or _describe(tp)  # fmt: skip
+    return _bad(origins, src, path or "<top level>", value, allowed)
+
+
+def _bad(origins: dict, src: str, path: str, value: Any, allowed: str) -> ConfigError:
+    return ConfigError(f"{_source_of(origins, path, src)}: {path}: bad value {value!r}; expected {allowed}")
+
+
+def _check_ranges(value: Any, path: str, origins: dict, src: str, bounds: tuple | None = None) -> None:
+    """The ``range`` metadata of every field, on the value or each of its elements."""
+    if dataclasses.is_dataclass(value):
+        for f in dataclasses.fields(value):
+            if f.name not in INTERNAL_FIELDS:
+                full = f"{path}.{f.name}" if path else f.name
+                _check_ranges(getattr(value, f.name), full, origins, src, f.metadata.get("range"))
+    elif isinstance(value, tuple):
+        for i, v in enumerate(value):
+            _check_ranges(v, f"{path}[{i}]", origins, src, bounds)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_ranges(v, f"{path}.{k}", origins, src)
+    elif bounds is not None and isinstance(value, (int, float)) and not isinstance(value, bool):
+        lo, hi, lo_open = bounds
+        if (lo is not None and (value <= lo if lo_open else value < lo)) or (hi is not None and value > hi):
+            left = "(" if lo_open else "["
+            where = _source_of(origins, path, src)
+            raise ConfigError(f"{where}: {path}: value {value!r} out of range; allowed {left}{lo}, {hi}]")
+
+
+def _build(data: Any, origins: dict, src: str) -> Config:
+    """The Config the merged data describes, or the ConfigError of its first problem."""
     if not isinstance(data, dict):
-        _fail(origins, src, path, data, "a mapping")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in INTERNAL_FIELDS}
-    kwargs = {}
-    for key, value in data.items():
-        full = f"{prefix}{key}"
-        if key not in fields:
-            allowed = ", ".join(fields)
-            raise ConfigError(f"{_source_of(origins, full, src)}: {full}: unknown key; allowed keys here: {allowed}")
-        f = fields[key]
-        kwargs[key] = _convert(hints[key], value, full, origins, src, dict(f.metadata))
-    for name, f in fields.items():
-        if name not in kwargs and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ConfigError(f"{_source_of(origins, prefix.rstrip('.'), src)}: {prefix}{name}: missing required key")
-    return cls(**kwargs)
+        raise _bad(origins, src, "<top level>", data, "a mapping")
+    for key in INTERNAL_FIELDS:  # set by the loader, never by a file
+        if key in data:
+            raise _refusal({"type": "unexpected_keyword_argument", "loc": (key,)}, data, origins, src)
+    try:
+        cfg = _adapter().validate_json(json.dumps(_as_json(data, Config, "", origins, src)))
+    except ValidationError as exc:
+        raise _refusal(exc.errors()[0], data, origins, src) from None
+    _check_ranges(cfg, "", origins, src)
+    return cfg
 
 
 # --------------------------------------------------------------------------------------------

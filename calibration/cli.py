@@ -23,12 +23,11 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
+from app.commands.console import Operator
 from app.config import CONFIG_DIR, Config, load_config
 from app.control.safety import SafetyViolation
 from app.errors import UserError
-from app.runtime.episode import connect_hardware
-from app.runtime.operator import Operator
-from app.runtime.session import SimWorld
+from app.runtime import SimWorld, connect_hardware
 from calibration.board import Board, board_pose, detect, sharpness
 from calibration.handeye import eye_in_hand, eye_to_hand, viewing_poses
 from calibration.intrinsics import (

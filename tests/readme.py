@@ -21,7 +21,7 @@ from app.config import REPO_ROOT, load_config
 from drivers.mock.scene import HOME
 from tests.headroom import with_headroom
 
-SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/bringup.py)": 1,
+SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/commands/bringup.py)": 1,
             "Calibration (calibration/)": 8}  # fmt: skip
 # What the operator types: the home pose confirmed; on the mock, workspace corners placed around home.
 CORNERS = (HOME + [0.5, -0.3, 0.5, 0, 0, 0], HOME + [-0.5, 0.4, -0.5, 0, 0, 0])

@@ -6,7 +6,7 @@ import time
 import pytest
 import yaml
 
-from app.bringup import Guide, StepFailed, step_drag_button, step_estop, step_servoj_t
+from app.commands.bringup import Guide, StepFailed, step_drag_button, step_estop, step_servoj_t
 from app.config import CONFIG_DIR, load_config
 from drivers.dobot.arm import NovaArm
 from drivers.mock.controller import MockController, MockSettings

@@ -7,8 +7,8 @@ import sys
 import threading
 import time
 
+from app.commands.doctor import check_dashboard, check_feedback
 from app.config import CONFIG_DIR, load_config
-from app.doctor import check_dashboard, check_feedback
 from drivers.dobot.dashboard import DashboardClient
 from drivers.mock.controller import MockController
 from tests.cli import run_cli

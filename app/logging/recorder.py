@@ -37,7 +37,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from app.config import ActionLayout
+from app.config import ActionLayout, FeatureMapping
 
 QUEUE_DEPTH = 256
 FLUSH_EVERY_S = 1.0
@@ -45,6 +45,20 @@ FLUSH_TIMEOUT_S = 5.0
 CLOSE_TIMEOUT_S = 10.0  # for the writer thread to drain the queue
 
 SERIES = ("x_m", "y_m", "z_m")
+
+
+STATE_NAMES = {
+    "joint_positions": [f"joint{i}_rad" for i in range(1, 7)],
+    "joint_velocities": [f"joint{i}_rad_s" for i in range(1, 7)],
+    "tool_position": ["x_m", "y_m", "z_m"],
+    "tool_rotation": ["rx_rad", "ry_rad", "rz_rad"],
+    "gripper": ["gripper"],
+}
+
+
+def state_names(features: FeatureMapping) -> list[str]:
+    """A name per element of observation.state (LeRobot's feature names), in order: name and unit."""
+    return [name for comp in features.state for name in STATE_NAMES[comp.name]]
 
 
 def action_names(layout: ActionLayout, action_dim: int) -> list[str]:

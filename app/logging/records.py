@@ -33,6 +33,10 @@ EPISODES_FILE = "episodes.jsonl"
 TORN_FILE = EPISODES_FILE + ".torn"
 LOCK_FILE = ".lock"
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+# Free disk under the run directory: three thresholds, each with its own job.
+DOCTOR_FREE_DISK_BYTES = 5 * 1024**3  # doctor passes: an hour of JPEG frames from two cameras, with margin
+RUN_START_FREE_DISK_BYTES = 2 * 1024**3  # `run` starts (its pre-flight)
+EPISODE_FREE_DISK_BYTES = 512 * 1024**2  # below this an episode stops the arm (a fault) before the disk fills
 LABELS = ("success", "failure", "discard")
 REQUIRED = {"task": str, "index": int, "mode": str, "label": (str, type(None)), "aal_ms": (int, float),
             "dbl_ms": (int, float), "warmup": bool, "stop_reason": str}  # fmt: skip

@@ -120,8 +120,7 @@ def dataset_stats(cfg: Config, root: Path, repo_id: str | None = None, relative_
     from lerobot.datasets.compute_stats import compute_relative_action_stats
 
     from app.errors import UserError
-    from app.logging.recorder import action_names
-    from app.runtime.episode import state_names
+    from app.logging.recorder import action_names, state_names
 
     if not (root / "meta" / "info.json").is_file():
         raise UserError(f"--dataset {root}: not a LeRobot dataset (no meta/info.json)")

@@ -18,21 +18,16 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
+
+from app.servo.interfaces import ReleaseTimes
 
 LEAD_ACTIONS = 2
 
 
-@dataclass
-class _ReleaseTimes:
-    urgent_release_ns: int = 0
-    tail_release_ns: int = 0
-
-
 class StreamedChunk:
-    """A chunk whose actions arrive one by one: the ChunkHandle interface a servo session publishes from."""
+    """A chunk whose actions arrive one by one: a PublishedChunk a servo session publishes from."""
 
     model_actions = None  # no model-space actions (RTC's left-over): nothing here is a policy's output
     streamed = True  # nothing is computed for the actions not yet sent: each one is planned to stop at its
@@ -41,7 +36,7 @@ class StreamedChunk:
     def __init__(self, chunk_id: int, size: int):
         self.chunk_id, self.size = chunk_id, size
         self.num_urgent = size  # every action is final when it arrives
-        self.times = _ReleaseTimes()
+        self.times = ReleaseTimes()
         self._actions: list[np.ndarray] = []
         self._listeners: list = []
         self._lock = threading.Lock()

@@ -1,7 +1,7 @@
 """One episode: hardware up, threads started, chunks requested as the servo loop needs them.
 
 Roles (one owner each, ../shared/DESIGN.md): the controller process (the arm's connections, the
-servo loop, :mod:`app.runtime.controller_process`); in this process a capture thread per camera,
+servo loop, :mod:`app.servo.controller_process`); in this process a capture thread per camera,
 the inference worker, the gripper, the Rerun logger and the controller's watcher; this module's
 ``EpisodeRunner.run`` is the conductor. Receding horizon: after S executed actions the next
 observation (newest frames, the arm state at that moment, the instruction) starts the next
@@ -16,30 +16,40 @@ import math
 import shutil
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from app.config import Config, FeatureMapping, dump_yaml
+from app.config import Config, dump_yaml
 from app.control.kinematics import Nova2Kinematics
-from app.control.motion import MotionController
 from app.errors import InferenceError, StopSignal
 from app.logging.recorder import EpisodeRecorder, action_names
-from app.runtime.controller_process import ControllerProcess, connect_and_enable
+from app.logging.records import EPISODE_FREE_DISK_BYTES
+from app.metrics.smoothness import smoothness, speeds_at_action_start
+from app.metrics.timeline import ChunkTiming, compute_figures
 from app.runtime.gripper_worker import GripperWorker
-from app.runtime.servo_loop import ServoLoop, joint_logger
-from app.runtime.smoothness import smoothness, speeds_at_action_start
-from app.runtime.timeline import ChunkTiming, compute_figures
+from app.servo.controller_process import ControllerProcess
+from app.servo.interfaces import PublishedChunk, ServoArm
 from drivers.cameras.stream import CameraStalled, CameraStream, CameraWatchdog, open_camera
-from drivers.dobot.arm import ArmState, NovaArm, StaleFeedbackError
+from drivers.dobot.arm import ArmState, StaleFeedbackError
 
-MIN_FREE_DISK_BYTES = 512 * 1024**2
 STATE_POLL_S = 0.0005  # arm_state_at: a packet is seen within half a millisecond of its arrival
 DISK_CHECK_EVERY_S = 0.008  # a statvfs costs microseconds: a full disk stops the arm within a servo period or two
 _FIRST_EPISODE_OF_PROCESS = [True]
+
+
+class ChunkSource(Protocol):
+    """Where an episode's chunks come from: the inference engine (local or remote) or a stand-in."""
+
+    def start_chunk(self, observation: dict, noise=None, inference_delay=None,
+                    prev_chunk_left_over=None) -> PublishedChunk: ...  # fmt: skip
+
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -79,7 +89,7 @@ class EpisodeResult:
 
 @dataclass
 class Hardware:
-    arm: ControllerProcess | NovaArm  # NovaArm only for `bench servo --servo thread`
+    arm: ServoArm  # the controller process; `bench servo`'s baseline runs the loop in this process
     kinematics: Nova2Kinematics
     cameras: dict[str, CameraStream]
     gripper: GripperWorker | None
@@ -98,28 +108,21 @@ class Hardware:
         self.arm.close()
 
 
-def connect_hardware(cfg: Config, synthetic_factory=None, servo: str = "process") -> Hardware:
+def connect_hardware(cfg: Config, synthetic_factory=None, arm: ServoArm | None = None) -> Hardware:
     """Connect the arm (enabled with the payload), the cameras and the gripper, as the config says.
 
-    The arm belongs to the controller process (``servo="thread"``: to this process, the baseline
-    of `nova-uad bench servo` only). ``synthetic`` cameras are rendered in this process from the
+    The arm belongs to the controller process, started here unless ``arm`` is given already
+    connected (the baseline of `nova-uad bench servo`). ``synthetic`` cameras are rendered in this process from the
     arm's state, and a gripper on python-can's ``virtual`` interface is simulated in this process
     too (that bus is in-process), so the sim config works against `nova-uad episode --mock` and a
     standalone `nova-uad mock` alike.
     """
-    from drivers.gripper.factory import open_gripper
+    from app.runtime.gripper_factory import open_gripper
 
-    if servo == "process":
+    if arm is None:
         arm = ControllerProcess(cfg).start()
         try:
             arm.connect()
-        except BaseException:
-            arm.close()
-            raise
-    else:
-        arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
-        try:
-            connect_and_enable(arm, cfg)
         except BaseException:
             arm.close()
             raise
@@ -140,20 +143,6 @@ def connect_hardware(cfg: Config, synthetic_factory=None, servo: str = "process"
         hw.close()
         raise
     return hw
-
-
-STATE_NAMES = {
-    "joint_positions": [f"joint{i}_rad" for i in range(1, 7)],
-    "joint_velocities": [f"joint{i}_rad_s" for i in range(1, 7)],
-    "tool_position": ["x_m", "y_m", "z_m"],
-    "tool_rotation": ["rx_rad", "ry_rad", "rz_rad"],
-    "gripper": ["gripper"],
-}
-
-
-def state_names(features: FeatureMapping) -> list[str]:
-    """A name per element of observation.state (LeRobot's feature names), in order: name and unit."""
-    return [name for comp in features.state for name in STATE_NAMES[comp.name]]
 
 
 def arm_state_at(arm, t_ns: int, timeout_s: float) -> ArmState:
@@ -220,8 +209,11 @@ def build_observation(cfg: Config, hw: Hardware, instruction: str) -> tuple[dict
 
 
 class EpisodeRunner:
-    def __init__(self, cfg: Config, engine, hw: Hardware, instruction: str, run_dir: Path, parameters: dict):
+    def __init__(self, cfg: Config, engine: ChunkSource, hw: Hardware, instruction: str, run_dir: Path,
+                 parameters: dict, free_disk_bytes: Callable[[Path], int] | None = None):  # fmt: skip
+        """``free_disk_bytes(path)``: the disk-space probe (default: statvfs), a seam for fault injection."""
         self.cfg, self.engine, self.hw = cfg, engine, hw
+        self.free_disk_bytes = free_disk_bytes or (lambda path: shutil.disk_usage(path).free)
         self.instruction = instruction
         self.run_dir = Path(run_dir)
         self.parameters = parameters
@@ -249,11 +241,7 @@ class EpisodeRunner:
                 f"# {cfg.uad.mode}\n```json\n{params}\n```\n\ninstruction: {self.instruction}\n\n"
                 f"```yaml\n{dump_yaml(cfg)}```"
             )
-        if isinstance(hw.arm, ControllerProcess):
-            loop = hw.arm.start_servo(recorder, hw.gripper)
-        else:
-            loop = ServoLoop(cfg, hw.arm, MotionController(cfg, hw.kinematics), hw.gripper, recorder,
-                             joint_logger(recorder) if recorder is not None else None).start()  # fmt: skip
+        loop = hw.arm.start_servo(recorder, hw.gripper)
         # A camera that vanishes stops the arm at its timeout, whenever the next observation would be taken.
         camera_watchdog = CameraWatchdog(hw.cameras.values(), lambda reason: loop.request_stop(reason, fault=True))
         camera_watchdog.start()
@@ -283,7 +271,7 @@ class EpisodeRunner:
                     break
                 if time.monotonic() >= next_disk_check:  # a statvfs per servo period, not one per 2 ms poll
                     next_disk_check = time.monotonic() + DISK_CHECK_EVERY_S
-                    if shutil.disk_usage(self.run_dir).free < MIN_FREE_DISK_BYTES:
+                    if self.free_disk_bytes(self.run_dir) < EPISODE_FREE_DISK_BYTES:
                         loop.request_stop("disk almost full", fault=True)
                         break
                 if inflight is not None:
@@ -372,7 +360,7 @@ class EpisodeRunner:
             recording=str(recorder.path) if recorder else None,
             servo_period_ms={"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
                              "max": float(periods.max())},
-            controller=self._controller_figures(loop),
+            controller=loop.controller_figures(),
             dropped_log_records=recorder.dropped if recorder else 0, network_ms=figures.network_ms,
             per_chunk=[dataclasses.asdict(c) for c in figures.chunks],
             tick_delay_ms=figures.tick_delay_ms, tail_blocking_ms=figures.tail_blocking_ms,
@@ -385,22 +373,6 @@ class EpisodeRunner:
             ended_by.result = result  # the run records it, then ends without asking anything
             raise ended_by
         return result
-
-    @staticmethod
-    def _controller_figures(loop) -> dict:
-        if isinstance(loop, ServoLoop):
-            return {
-                "process": False,
-                "realtime": "a thread of the main process",
-                "realtime_granted": False,
-                "overruns": loop.overruns,
-                "longest_overrun_run": loop.longest_overrun_run,
-                "cpu_percent": round(100.0 * loop.cpu_s / loop.wall_s, 2) if loop.wall_s else 0.0,
-                "stop_started_ns": loop.stop_started_ns,
-            }
-        return {"process": True, "realtime": loop.realtime, "realtime_granted": loop.controller.realtime_granted,
-                "overruns": loop.overruns, "longest_overrun_run": loop.longest_overrun_run,
-                "cpu_percent": round(loop.cpu_percent, 2), "stop_started_ns": loop.stop_started_ns}  # fmt: skip
 
     def _wants_chunk(self, loop, timings, last_latency_s, t_act) -> bool:
         current, left, _ = loop.progress()

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from app.config import Config
 from app.errors import UserError
-from app.runtime.timeline import ChunkTiming
-from app.runtime.tune_u import (
+from app.metrics.timeline import ChunkTiming
+from app.metrics.tune_u import (
     BLOCKING_THRESHOLD_MS,
     NoUrgentCountQualifies,
     TuneResult,
@@ -22,7 +22,7 @@ from app.runtime.tune_u import (
 )
 
 if TYPE_CHECKING:  # the policy stack (torch, LeRobot) loads only where an engine is built
-    from app.policy.engine import InferenceEngine
+    from app.policy.engine import EngineSettings, InferenceEngine
 
 
 def synthetic_observation(cfg: Config, seed: int = 0) -> dict:
@@ -95,10 +95,18 @@ def resolve_num_urgent(cfg: Config, loaded, log=print) -> int:
     return result.num_urgent
 
 
-def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None = None, log=print):
-    """(engine, parameters) for the config's mode; ``sleeping=(t_vlm_s, t_d_s)`` uses the sleeping stand-in."""
+class EngineStandIn(Protocol):
+    """An engine in place of the policy (the benches' sleeping one): its prefix and step times are known."""
+
+    t_vlm_s: float
+    t_d_s: float
+
+    def build(self, cfg: Config, settings: EngineSettings): ...
+
+
+def build_engine(cfg: Config, loaded=None, stand_in: EngineStandIn | None = None, log=print):
+    """(engine, parameters) for the config's mode; with ``stand_in``, its engine instead of the policy's."""
     from app.policy.engine import EngineSettings, InferenceEngine
-    from app.runtime.sleeping_engine import SleepingEngine
 
     u = cfg.uad
     if cfg.policy.remote:
@@ -110,14 +118,14 @@ def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None 
                         "action_rate_hz": cfg.policy.action_rate_hz}  # fmt: skip
     num_urgent = None
     if u.mode == "uad":
-        if sleeping is not None and u.num_urgent == "auto":
-            t_vlm, t_d = (int(v * 1e9) for v in sleeping)
+        if stand_in is not None and u.num_urgent == "auto":
+            t_vlm, t_d = int(stand_in.t_vlm_s * 1e9), int(stand_in.t_d_s * 1e9)
 
             def sample(n_u: int) -> ChunkTiming:  # the sleeping model's timing is known exactly
                 return ChunkTiming(0, 0, t_vlm, t_vlm + u.urgent_steps * t_d, t_vlm + u.num_steps * t_d, n_u)
 
             num_urgent = tune_u(sample, cfg.policy.executed_actions, 1.0 / cfg.policy.action_rate_hz, 1).num_urgent
-        elif sleeping is None:
+        elif stand_in is None:
             num_urgent = resolve_num_urgent(cfg, loaded, log)
         else:
             num_urgent = int(u.num_urgent)
@@ -127,10 +135,10 @@ def build_engine(cfg: Config, loaded=None, sleeping: tuple[float, float] | None 
         "num_urgent": 0 if settings.schedule.is_vanilla else settings.schedule.num_urgent,
         "reconcile": settings.schedule.reconcile, "ghost_correction": settings.ghost_correction,
         "chunk_size": cfg.policy.chunk_size, "executed_actions": cfg.policy.executed_actions,
-        "action_rate_hz": cfg.policy.action_rate_hz, "policy": "sleeping" if sleeping else cfg.policy.checkpoint_dir,
+        "action_rate_hz": cfg.policy.action_rate_hz, "policy": "sleeping" if stand_in else cfg.policy.checkpoint_dir,
     }  # fmt: skip
-    if sleeping is not None:
-        return SleepingEngine(cfg, settings, *sleeping), parameters
+    if stand_in is not None:
+        return stand_in.build(cfg, settings), parameters
     return InferenceEngine(loaded, settings, cfg.policy.features.action_layout), parameters
 
 

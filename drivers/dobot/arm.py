@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.config import MIN_SERVO_PERIOD_S, RobotConfig
 from drivers.dobot import protocol as p
+from drivers.dobot.config import MIN_SERVO_PERIOD_S, RobotConfig
 from drivers.dobot.dashboard import DashboardClient
 from drivers.dobot.feedback import FeedbackClient
 

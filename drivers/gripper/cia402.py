@@ -36,8 +36,8 @@ from canopen.pdo import PdoMap
 from canopen.profiles.p402 import BaseNode402, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from app.config import GripperConfig
 from drivers.gripper.base import GripperFault, GripperSetupError, GripperStatus, GripperTimeout
+from drivers.gripper.config import GripperConfig
 
 CONTROLWORD, STATUSWORD = 0x6040, 0x6041
 ERROR_CODE, ERROR_REGISTER = 0x603F, 0x1001

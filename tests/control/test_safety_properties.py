@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from app.benches.safety import braking_margin_keeps_the_arm_inside, hypothesis_test, inside, setup
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
 from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
-from app.control.safety_properties import braking_margin_keeps_the_arm_inside, hypothesis_test, inside, setup
 
 
 @pytest.mark.parametrize(("name", "examples"), [("checker passes only safe commands", 300),
@@ -71,7 +71,7 @@ def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
     stop that follows runs to rest within every joint limit (it used to be refused at once: Stop() at speed)."""
     import pinocchio as pin
 
-    from app.control.safety_properties import BRAKE_TICKS, assert_within_limits
+    from app.benches.safety import BRAKE_TICKS, assert_within_limits
 
     s = setup(0.25)
     cfg = dataclasses.replace(s.cfg, policy=dataclasses.replace(s.cfg.policy, action_representation="ee_absolute"))

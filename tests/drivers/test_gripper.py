@@ -8,12 +8,12 @@ import can
 import pytest
 
 from app.cli import main
+from app.commands.doctor import check_canopen_gripper, state_of
 from app.config import CONFIG_DIR, ConfigError, load_config
+from app.runtime.gripper_factory import open_gripper
 from app.runtime.gripper_worker import GripperWorker
 from drivers.gripper.base import GripperFault, GripperSetupError, GripperTimeout
 from drivers.gripper.cia402 import Cia402Gripper, describe_error, scan
-from drivers.gripper.doctor import check_canopen_gripper, state_of
-from drivers.gripper.factory import open_gripper
 from drivers.mock.gripper import MockCia402Gripper
 
 HEARTBEAT_TIMEOUT_S = 0.3

@@ -204,7 +204,7 @@ def test_a_chunk_offered_while_its_slot_is_being_written_is_taken_a_tick_later_n
     """The controller reads an offered chunk on its next tick. A main process preempted in the middle of writing
     that chunk's slot (its sequence counter odd for longer than the reader retries) must delay the chunk by a
     tick or two, not drop it: the arm would then wait for it until the stream times out."""
-    from app.runtime import exchange as x
+    from app.servo import exchange as x
 
     session = robot.session
     offer = session.offer_chunk

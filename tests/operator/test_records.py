@@ -125,7 +125,7 @@ def test_a_full_disk_is_one_line_and_leaves_the_file_readable(run, monkeypatch, 
 
 
 def test_a_full_disk_ends_the_run_in_one_line_saying_the_arm_is_stopped(run, monkeypatch):
-    from app.runtime.operator import _record
+    from app.commands.run import _record
 
     monkeypatch.setattr(os, "write", lambda fd, data: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left")))
     with pytest.raises(UserError) as err:

@@ -3,25 +3,16 @@
 import dataclasses
 import threading
 
+from app.benches.mock_episode import mock_episodes
 from app.remote.server import start_server
-from app.runtime.episode import EpisodeRunner, connect_hardware
-from app.runtime.session import SimWorld, build_engine
 from tests.remote.conftest import DelayProxy, client_cfg
 
 
 def episode(cfg, tmp_path, seconds, during=None):
-    with SimWorld(cfg) as world:
-        run_cfg = world.config()
-        engine, params = build_engine(run_cfg, None)
-        hw = connect_hardware(run_cfg)
-        runner = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params)
+    with mock_episodes(cfg, tmp_path) as episodes:
         if during:
             threading.Timer(1.0, during).start()
-        try:
-            return runner.run(seconds)
-        finally:
-            engine.close()
-            hw.close()
+        return episodes.run(seconds)
 
 
 def test_link_delay_enters_aal_and_a_cut_link_stops_the_arm(remote_cfg, server, tmp_path):

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.benches.faults import controller_children
 from app.config import CONFIG_DIR
-from app.runtime.fault_bench import controller_children
-from app.runtime.servo_loop import Fault, ServoLoop
+from app.servo.loop import Fault, ServoLoop
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
 from tests.headroom import TIMING_HEADROOM_ARGS
@@ -131,7 +131,7 @@ def test_overruns_are_counted_and_too_many_in_a_row_is_a_fault():
 
 
 def test_exchange_sequence_lock_gives_whole_records():
-    from app.runtime import exchange as x
+    from app.servo import exchange as x
 
     ex = x.Exchange.create(50, 7)
     try:
@@ -149,7 +149,7 @@ MATCH = 0.02  # UAD's speed within 2% of vanilla's (the issue's target); measure
 
 
 def speeds_around_the_boundary(tmp_path, mode, monkeypatch, seconds=6.0):
-    """Per chunk id: (the commanded joint speed (rad/s, the ServoJ steps over T_s, as app.runtime.smoothness
+    """Per chunk id: (the commanded joint speed (rad/s, the ServoJ steps over T_s, as app.metrics.smoothness
     computes it) at every tick from the start of action U-1 to the start of action U+2, the speed at the start
     of action U, at the start of action U-2, and why the chunk is not comparable ("": it is)).
 
@@ -159,9 +159,9 @@ def speeds_around_the_boundary(tmp_path, mode, monkeypatch, seconds=6.0):
     time (the observation is built first) and from a feedback packet whose phase against the ticks each mock
     sets anew: one tick's difference moves the chunk's first target by 0.45 mrad of its 5.6 mrad, and that
     alone changed the speeds around action U by up to 9% between two runs."""
-    from app.runtime.controller_process import ControllerProcess, ServoSession
-    from app.runtime.episode import EpisodeRunner, connect_hardware
-    from app.runtime.session import SimWorld, build_engine
+    from app.benches.mock_episode import mock_episodes
+    from app.benches.sleeping_engine import SleepingStandIn
+    from app.servo.controller_process import ControllerProcess, ServoSession
 
     sessions = []
     original = ControllerProcess.start_servo
@@ -171,7 +171,7 @@ def speeds_around_the_boundary(tmp_path, mode, monkeypatch, seconds=6.0):
         return sessions[-1]
 
     def reference_at_need(self, q_measured):  # the joints commanded at the last tick before the chunk was due
-        from app.runtime import exchange as x
+        from app.servo import exchange as x
 
         need, ex = self.need_since_ns, self.ex
         deadline = time.monotonic() + 0.5
@@ -186,15 +186,9 @@ def speeds_around_the_boundary(tmp_path, mode, monkeypatch, seconds=6.0):
     monkeypatch.setattr(ControllerProcess, "start_servo", start_servo)
     monkeypatch.setattr(ServoSession, "chunk_reference", reference_at_need)
     cfg = sim_cfg(**{"uad.mode": mode, "uad.num_urgent": URGENT})
-    with SimWorld(cfg) as world:
-        run_cfg = world.config()
-        engine, params = build_engine(run_cfg, None, (0.130, 0.020))
-        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
-        try:
-            result = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params).run(seconds)
-        finally:
-            engine.close()
-            hw.close()
+    with mock_episodes(cfg, tmp_path, stand_in=SleepingStandIn()) as episodes:
+        run_cfg = episodes.cfg
+        result = episodes.run(seconds)
     assert result.stop_reason == "time limit"
     session = sessions[-1]
     t, q = np.asarray(session.tick_ns), np.asarray(session.tick_q_command)

@@ -7,11 +7,12 @@ import time
 import numpy as np
 import pytest
 
+from app.benches.mock_episode import mock_episodes
+from app.benches.sleeping_engine import SleepingEngine, SleepingStandIn
 from app.config import CONFIG_DIR, load_config
 from app.runtime import episode as episode_module
 from app.runtime.episode import EpisodeRunner, connect_hardware
 from app.runtime.session import SimWorld, build_engine
-from app.runtime.sleeping_engine import SleepingEngine
 
 FAST = (0.03, 0.005)  # T_VLM, T_D of the sleeping stand-in: quick episodes
 RERUN = str(__import__("pathlib").Path(__import__("sys").executable).parent / "rerun")
@@ -36,7 +37,7 @@ def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engin
             world_hook(world)
         run_cfg = world.config()
         if engine is None:
-            engine, params = build_engine(run_cfg, None, FAST)
+            engine, params = build_engine(run_cfg, None, SleepingStandIn(*FAST))
         else:
             params = {"mode": run_cfg.uad.mode}
         hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
@@ -93,15 +94,8 @@ def test_uad_with_the_tiny_network(tmp_path):
     ckpt = make_tiny_policy(tmp_path / "tiny", load_config(CONFIG_DIR / "sim.yaml"))
     cfg = sim_cfg(**{"policy.checkpoint_dir": str(ckpt), "policy.tokenizer_dir": str(ckpt / "tokenizer")})
     loaded = load_policy(cfg.policy)
-    with SimWorld(cfg) as world:
-        run_cfg = world.config()
-        engine, params = build_engine(run_cfg, loaded)
-        hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
-        try:
-            result = EpisodeRunner(run_cfg, engine, hw, "press the button", tmp_path, params).run(2.0)
-        finally:
-            engine.close()
-            hw.close()
+    with mock_episodes(cfg, tmp_path, loaded) as episodes:
+        result = episodes.run(2.0)
     assert result.stop_reason == "time limit" and result.stopped_at_rest and result.chunks >= 2
     verify_recording(result.recording)
 

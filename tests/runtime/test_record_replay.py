@@ -109,7 +109,7 @@ def servoj_joints(mock, count):
 def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(recorded, tmp_path):
     from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
 
-    from app.runtime.replay import replay_actions, start_joints
+    from app.commands.replay import replay_actions, start_joints
 
     root, _, _ = recorded
     actions, states = episode(root, 0)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from app.runtime.smoothness import smoothness, speeds_at_action_start
-from app.runtime.timeline import ExecutedAction
+from app.metrics.smoothness import smoothness, speeds_at_action_start
+from app.metrics.timeline import ExecutedAction
 
 T_S = 0.008
 T_ACT = 0.05

@@ -4,6 +4,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -131,7 +132,7 @@ class _BadReplyArm:
 
 def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(controller):
     from app.control.motion import MotionController
-    from app.runtime.servo_loop import ServoLoop
+    from app.servo.loop import ServoLoop
 
     cfg = sim_cfg()
     arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
@@ -142,7 +143,8 @@ def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(contr
         while not arm.state().enabled and time.monotonic() < deadline:
             time.sleep(0.01)
         wrapped = _BadReplyArm(arm)
-        loop = ServoLoop(cfg, wrapped, MotionController(cfg)).start()
+        loop = ServoLoop(cfg, wrapped, MotionController(cfg))
+        threading.Thread(target=loop.run, daemon=True).start()
         time.sleep(0.2)
         wrapped.braking = True
         loop.request_stop("operator stop")
@@ -168,8 +170,11 @@ def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
 # ---------------------------------------------------------------- signals to the main process
 
 
-def episode_process(mock_process, tmp_path, seconds=30):
-    args = [NOVA_UAD, "episode", "--config", str(CONFIG_DIR / "sim.yaml"), "--sleeping-policy", "--seconds",
+def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False):
+    """``sigint_ignored``: started as a shell's background job is, with SIGINT ignored (inherited through exec)."""
+    ignore = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+              "os.execv(sys.argv[1], sys.argv[1:])"] if sigint_ignored else []  # fmt: skip
+    args = [*ignore, NOVA_UAD, "episode", "--config", str(CONFIG_DIR / "sim.yaml"), "--sleeping-policy", "--seconds",
             str(seconds), "--runs-dir", str(tmp_path), "--set", f"robot.dashboard_port={mock_process.dashboard_port}",
             "--set", f"robot.feedback_port={mock_process.feedback_port}", "--set", "uad.num_urgent=2",
             "--set", "safety.feedback_stale_s=0.3", "--set", "safety.camera_stale_s=1.0",
@@ -188,7 +193,8 @@ def wait_streaming(mock_process, proc, servoj=150):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
 def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_kept(tmp_path, sig):
     with MockProcess(MockSettings()) as mock_process:
-        proc = episode_process(mock_process, tmp_path)
+        # SIGINT: as from a background job, which inherits it ignored; a SIGINT to the app must still stop the arm
+        proc = episode_process(mock_process, tmp_path, sigint_ignored=sig == signal.SIGINT)
         try:
             wait_streaming(mock_process, proc)
             sent_ns = time.monotonic_ns()
@@ -319,7 +325,7 @@ def test_a_gripper_that_falls_silent_during_a_set_point_is_reported_at_its_timeo
 def test_the_allowed_stop_is_the_time_optimal_jerk_limited_one():
     from ruckig import ControlInterface, InputParameter, Ruckig, Trajectory
 
-    from app.runtime.fault_bench import stop_distance
+    from app.benches.faults import stop_distance
 
     cases = [(1.0, 0.0), (1.0, 3.0), (1.0, -3.0), (0.1, -4.0), (0.2, 2.0), (-1.2, 1.0), (0.0, 0.0), (-0.015, 3.98),
              (0.126, 4.0), (0.0, -2.0)]  # fmt: skip
@@ -339,7 +345,7 @@ def test_the_allowed_stop_is_the_time_optimal_jerk_limited_one():
 
 
 def test_the_readme_fault_table_is_the_generated_one():
-    from app.runtime.fault_bench import markdown_table
+    from app.benches.faults import markdown_table
 
     readme = (Path(__file__).parents[2] / "README.md").read_text()
     assert markdown_table() in readme

@@ -2,8 +2,8 @@
 
 import pytest
 
-from app.runtime.timeline import ChunkTiming, ExecutedAction, analytic_aal_ms, compute_figures
-from app.runtime.tune_u import NoUrgentCountQualifies, tune_u
+from app.metrics.timeline import ChunkTiming, ExecutedAction, analytic_aal_ms, compute_figures
+from app.metrics.tune_u import NoUrgentCountQualifies, tune_u
 
 MS = 1_000_000
 T_ACT = 50 * MS
@@ -121,7 +121,7 @@ def test_tail_blocking_is_the_tail_actions_wait():
 
 
 def test_tune_key_names_the_device_model_threads_and_sampler_version():
-    from app.runtime import tune_u as tu
+    from app.metrics import tune_u as tu
 
     base = tu.cache_key("ckpt", "cpu", "float32", 10, 1, 10, 0.05, False, "Some CPU", 2, "abc")
     assert "Some CPU" in base and "threads=2" in base and "sampler=abc" in base

@@ -34,10 +34,8 @@ from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
 from app.config import Config, load_config, require_calibration, validate
-from app.logging.recorder import action_names
-from app.runtime.action_stream import ActionStream
-from app.runtime.episode import Hardware, arm_state_at, connect_hardware, state_names, state_vector
-from app.runtime.servo_loop import BRAKE_TIMEOUT_S
+from app.logging.recorder import action_names, state_names
+from app.runtime import BRAKE_TIMEOUT_S, ActionStream, Hardware, arm_state_at, connect_hardware, state_vector
 from drivers.dobot.protocol import MODE_BACKDRIVE
 from lerobot_robot_dobot_nova2.config_dobot_nova2 import DobotNova2Config
 
@@ -119,7 +117,7 @@ class DobotNova2(Robot):
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         try:
             if self.config.mock:
-                from app.runtime.session import SimWorld
+                from app.runtime import SimWorld
 
                 self._world = SimWorld(self.deployment).__enter__()
                 self._cfg = self._world.config()

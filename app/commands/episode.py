@@ -10,11 +10,9 @@ from pathlib import Path
 import yaml
 
 from app.config import REPO_ROOT, Config, require_calibration
+from app.metrics.tune_u import store_cached
 from app.runtime.episode import EpisodeRunner, connect_hardware, write_config
 from app.runtime.session import SimWorld, build_engine, summarize, tune_key, tune_num_urgent
-from app.runtime.tune_u import store_cached
-
-SLEEPING_TIMES_S = (0.130, 0.020)
 
 
 def _runs_dir(cfg: Config, override: str | None) -> Path:
@@ -27,14 +25,14 @@ def _runs_dir(cfg: Config, override: str | None) -> Path:
 def run_episode_command(cfg: Config, args) -> int:
     require_calibration(cfg)
     loaded = None
-    if not args.sleeping_policy and not cfg.policy.remote:
+    if args.stand_in is None and not cfg.policy.remote:
         from app.policy.loading import load_policy
 
         loaded = load_policy(cfg.policy)
     world = SimWorld(cfg) if args.mock else contextlib.nullcontext()
     with world:
         run_cfg = world.config() if args.mock else cfg
-        engine, parameters = build_engine(run_cfg, loaded, SLEEPING_TIMES_S if args.sleeping_policy else None)
+        engine, parameters = build_engine(run_cfg, loaded, args.stand_in)
         hw = connect_hardware(run_cfg, SimWorld.synthetic_factory if args.mock else None)
         try:
             run_dir = _runs_dir(cfg, args.runs_dir)

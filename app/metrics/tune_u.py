@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.runtime.timeline import ChunkTiming
+from app.metrics.timeline import ChunkTiming
 
 BLOCKING_THRESHOLD_MS = 0.2
 CACHE_PATH = Path(os.environ.get("NOVA_UAD_CACHE", Path.home() / ".cache" / "nova-uad")) / "tuned_u.json"

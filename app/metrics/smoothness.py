@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.runtime.timeline import ExecutedAction
+from app.metrics.timeline import ExecutedAction
 
 STOP_SPEED_RAD_S = 0.01
 STOP_TICKS = 2

@@ -20,12 +20,31 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from app.metrics.timeline import ExecutedAction
+from drivers.dobot.arm import ArmState
+
 CHUNK_SLOTS = 4  # at most two chunks are live (executing, next); a slot is reused four offers later
 EXECUTED_RING = 4096  # actions; the main process drains it every few milliseconds
 TICK_RING = 8192  # servo ticks (65 s at 8 ms)
 TEXT = "S400"
 
 KIND_URGENT, KIND_TAIL = 1, 2
+KINDS = {"urgent": KIND_URGENT, "tail": KIND_TAIL}
+
+# The one pairing of each message with its record: (the message's field, the record's field, dtype, shape).
+STATE_FIELDS = (
+    ("q_rad", "q", "<f8", (6,)), ("qd_rad_s", "qd", "<f8", (6,)), ("q_target_rad", "q_target", "<f8", (6,)),
+    ("tool_position_m", "tool_position", "<f8", (3,)), ("tool_rpy_rad", "tool_rpy", "<f8", (3,)),
+    ("mode", "mode", "<i4", ()), ("error", "error", "u1", ()), ("collision", "collision", "u1", ()),
+    ("estop", "estop", "u1", ()), ("protective_stop", "protective_stop", "u1", ()), ("enabled", "enabled", "u1", ()),
+    ("current_command_id", "command_id", "<i8", ()), ("timestamp_ms", "timestamp_ms", "<i8", ()),
+    ("received_ns", "received_ns", "<i8", ()),
+)  # fmt: skip
+EXECUTED_FIELDS = (
+    ("chunk_id", "chunk_id", "<i8", ()), ("index", "index", "<i4", ()), ("kind", "kind", "u1", ()),
+    ("available_ns", "available_ns", "<i8", ()), ("due_ns", "due_ns", "<i8", ()), ("start_ns", "start_ns", "<i8", ()),
+    ("request_ns", "request_ns", "<i8", ()), ("target_q", "target_q", "<f8", (6,)),
+)  # fmt: skip
 
 
 def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
@@ -36,15 +55,11 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("streamed", "u1"),  # actions sent one by one (a LeRobot robot, a replay): no tail is being computed
     ])  # fmt: skip
     state = np.dtype([
-        ("seq", "<u8"), ("q", "<f8", (6,)), ("qd", "<f8", (6,)), ("q_target", "<f8", (6,)),
-        ("tool_position", "<f8", (3,)), ("tool_rpy", "<f8", (3,)), ("mode", "<i4"), ("error", "u1"),
-        ("collision", "u1"), ("estop", "u1"), ("protective_stop", "u1"),
-        ("enabled", "u1"), ("command_id", "<i8"), ("timestamp_ms", "<i8"), ("received_ns", "<i8"),
+        ("seq", "<u8"), *((field, kind, shape) for _, field, kind, shape in STATE_FIELDS),
         ("problem", TEXT),  # why there is no fresh state: "lost: ..." or "stale: ...", else empty
     ])  # fmt: skip
-    executed = np.dtype([("chunk_id", "<i8"), ("index", "<i4"), ("kind", "u1"), ("available_ns", "<i8"),
-                         ("due_ns", "<i8"), ("start_ns", "<i8"), ("request_ns", "<i8"),
-                         ("action", "<f8", (action_dim,)), ("target_q", "<f8", (6,))])  # fmt: skip
+    executed = np.dtype([*((field, kind, shape) for _, field, kind, shape in EXECUTED_FIELDS),
+                         ("action", "<f8", (action_dim,))])  # fmt: skip
     tick = np.dtype([("tick_ns", "<i8"), ("q_measured", "<f8", (6,)), ("q_command", "<f8", (6,))])
     return np.dtype([
         ("heartbeat_ns", "<i8"),
@@ -134,3 +149,40 @@ def text(value) -> str:
 def encode(message: str, size: int = 400) -> bytes:
     data = message.encode("utf-8")
     return data[:size]
+
+
+def _value(raw, kind: str):
+    if kind == "u1":
+        return bool(raw)
+    if kind.startswith("<i"):
+        return int(raw)
+    return np.array(raw, dtype=float)  # a copy: the record is shared memory or a copy that gets reused
+
+
+def state_fields(state: ArmState) -> dict:
+    """The state record's fields for ``state`` (for :func:`write_locked`)."""
+    return {field: getattr(state, attr) for attr, field, _, _ in STATE_FIELDS}
+
+
+def decode_state(record) -> ArmState:
+    return ArmState(**{attr: _value(record[field], kind) for attr, field, kind, _ in STATE_FIELDS})
+
+
+def write_executed(entry, executed: ExecutedAction, action: np.ndarray) -> None:
+    """One executed-ring entry: the action as started and what the servo loop knew of it."""
+    for attr, field, _, _ in EXECUTED_FIELDS:
+        value = getattr(executed, attr)
+        if attr == "kind":
+            value = KINDS[value]
+        elif attr == "target_q" and value is None:
+            value = np.full(6, np.nan)
+        entry[field] = value
+    entry["action"] = action
+
+
+def read_executed(entry) -> tuple[ExecutedAction, np.ndarray]:
+    values = {attr: _value(entry[field], kind) for attr, field, kind, _ in EXECUTED_FIELDS}
+    values["kind"] = "urgent" if int(entry["kind"]) == KIND_URGENT else "tail"
+    target = values["target_q"]
+    values["target_q"] = tuple(float(v) for v in target) if np.all(np.isfinite(target)) else None
+    return ExecutedAction(**values), np.array(entry["action"])

@@ -6,9 +6,9 @@ and available (otherwise the streamer decelerates and holds), and sends the stre
 command as ServoJ. Any fault, the time limit or the operator's stop ends in a controlled stop:
 decelerate within the limits while still streaming, then ``Stop()``.
 
-It runs in the controller process (:mod:`app.runtime.controller_process`, ``run()`` on that
-process's main thread); ``start()`` runs it as a thread of the calling process, which only
-``nova-uad bench servo`` uses, as the baseline the process is measured against.
+It runs in the controller process (:mod:`app.servo.controller_process`, ``run()`` on that
+process's main thread). ``nova-uad bench servo`` also runs it on a thread of the main process, as
+the baseline the process is measured against (:mod:`app.benches.servo`).
 
 A tick later than 1.5 servo periods after the previous one is an overrun: counted, the missed
 ticks skipped (never sent as a burst), and more than ``controller.max_consecutive_overruns`` in a
@@ -27,27 +27,14 @@ from app.config import Config
 from app.control.kinematics import IKError
 from app.control.motion import MotionController
 from app.control.safety import SafetyViolation
-from app.runtime.timeline import ExecutedAction
+from app.metrics.timeline import ExecutedAction
 from drivers.dobot.arm import NovaArm, QueueLagError, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, ReplyTimeoutError
 from drivers.dobot.protocol import MODE_ENABLE, MODE_RUNNING, DobotError
 
 BRAKE_TIMEOUT_S = 3.0
-JOINT_LOG_EVERY = 4  # log joints every 4th tick (~31 Hz at 8 ms)
 OVERRUN_PERIODS = 1.5
 REST_SPEED_RAD_S = 1e-3
-
-
-def joint_logger(recorder):
-    """An ``after_tick`` for a servo loop run as a thread: every 4th tick's joints to the recorder."""
-    ticks = [0]
-
-    def log(now_ns: int, state, q) -> None:
-        ticks[0] += 1
-        if ticks[0] % JOINT_LOG_EVERY == 0:
-            recorder.joints(now_ns, state.q_rad, q)
-
-    return log
 
 
 def controller_fault(state, last_command, max_tracking_error_rad: float) -> str | None:
@@ -134,17 +121,9 @@ class ServoLoop:
         self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
-        self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
         self.finished = threading.Event()
 
     # ---------------------------------------------------------------- other threads' side
-    def start(self) -> ServoLoop:
-        self._thread.start()
-        return self
-
-    def join(self, timeout: float | None = None) -> None:
-        self._thread.join(timeout)
-
     def request_stop(self, reason: str, fault: bool = False) -> None:
         with self._lock:
             if self._stop_request is None:

@@ -2,13 +2,13 @@
 
 The controller process (``multiprocessing`` spawn context) owns the arm's dashboard and feedback
 connections from connect to close and runs everything that commands the arm: the servo loop of
-an episode (streamer, IK, safety checker, watchdogs, ServoJ; :class:`app.runtime.servo_loop.ServoLoop`
+an episode (streamer, IK, safety checker, watchdogs, ServoJ; :class:`app.servo.loop.ServoLoop`
 on its main thread) and the slow set-up moves (home pose, calibration). It asks for real-time
 scheduling (SCHED_FIFO at ``controller.realtime_priority``, ``controller.cpu`` if set) and runs
 without it when refused; the episode summary says which it got. It sleeps between ticks.
 
 The main process (conductor, inference, cameras, gripper, recorder) talks to it through one
-shared-memory block (:mod:`app.runtime.exchange`: chunks in; state, executed actions, ticks and
+shared-memory block (:mod:`app.servo.exchange`: chunks in; state, executed actions, ticks and
 the end of a session out; a stop request in) and, for the rare commands (connect, a move, drag
 mode, a tool output), a pipe. Nothing is pickled per tick.
 
@@ -38,9 +38,10 @@ from app.control.kinematics import IKError, Nova2Kinematics
 from app.control.motion import SETUP_SPEED_FRACTION, MotionController, MoveInterrupted, move_to_joints
 from app.control.safety import SafetyViolation
 from app.errors import MotionStopped, StopSignal
-from app.runtime import exchange as x
-from app.runtime.servo_loop import Fault, ServoLoop, controller_fault
-from app.runtime.timeline import ExecutedAction
+from app.metrics.timeline import ExecutedAction
+from app.servo import exchange as x
+from app.servo.interfaces import ReleaseTimes
+from app.servo.loop import Fault, ServoLoop, controller_fault
 from drivers.dobot.arm import STOP_DELIVERY_S, ArmState, NovaArm, StaleFeedbackError
 from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
 from drivers.dobot.protocol import DobotError
@@ -101,20 +102,14 @@ def _ask_for_realtime(cfg: Config) -> tuple[bool, str]:
     return granted, "; ".join(parts)
 
 
-class _SharedChunkTimes:
-    def __init__(self):
-        self.urgent_release_ns = 0
-        self.tail_release_ns = 0
-
-
 class SharedChunk:
-    """A chunk slot seen from the controller: the ChunkHandle interface the servo loop reads."""
+    """A chunk slot seen from the controller: the servo loop reads it as a ChunkHandle."""
 
     model_actions = None  # RTC's left-over is taken in the main process, which holds the real handle
 
     def __init__(self, slot, chunk_id: int, num_urgent: int, streamed: bool = False):
         self._slot, self.chunk_id, self.num_urgent, self.streamed = slot, chunk_id, num_urgent, streamed
-        self.times = _SharedChunkTimes()
+        self.times = ReleaseTimes()
         self._seen_seq = -1
         self._cached: tuple[np.ndarray | None, str | None] = (None, None)
         self._done = False
@@ -166,14 +161,8 @@ class _ExecutedRing:
         self._ex, self._executed = ex, loop_executed
 
     def executed(self, now_ns: int, action, kind: str) -> None:
-        record = self._executed[-1]
         count = int(self._ex["executed_count"])
-        entry = self._ex["executed"][count % x.EXECUTED_RING]
-        entry["chunk_id"], entry["index"], entry["available_ns"] = record.chunk_id, record.index, record.available_ns
-        entry["kind"] = x.KIND_URGENT if kind == "urgent" else x.KIND_TAIL
-        entry["due_ns"], entry["start_ns"], entry["request_ns"] = record.due_ns, record.start_ns, record.request_ns
-        entry["action"] = action
-        entry["target_q"] = record.target_q if record.target_q is not None else np.full(6, np.nan)
+        x.write_executed(self._ex["executed"][count % x.EXECUTED_RING], self._executed[-1], action)
         self._ex["executed_count"] = count + 1
 
 
@@ -216,12 +205,7 @@ class Controller:
             problem = "lost: the arm is not connected"
         fields = {"problem": x.encode(problem)}
         if state is not None:
-            fields.update(q=state.q_rad, qd=state.qd_rad_s, q_target=state.q_target_rad,
-                          tool_position=state.tool_position_m, tool_rpy=state.tool_rpy_rad, mode=state.mode,
-                          error=state.error, collision=state.collision, estop=state.estop, enabled=state.enabled,
-                          protective_stop=state.protective_stop,
-                          command_id=state.current_command_id, timestamp_ms=state.timestamp_ms,
-                          received_ns=state.received_ns)  # fmt: skip
+            fields.update(x.state_fields(state))
         x.write_locked(self.ex["state"], fields)
 
     def stop_requested(self) -> tuple[str, bool] | None:
@@ -585,14 +569,7 @@ class ControllerProcess:
         age_s = (time.monotonic_ns() - int(record["received_ns"])) / 1e9
         if age_s > self.cfg.safety.feedback_stale_s + 2 * self.cfg.controller.stall_periods * self.period_s:
             raise StaleFeedbackError(f"the controller process published no state for {age_s:.3f} s")
-        return ArmState(
-            q_rad=record["q"].copy(), qd_rad_s=record["qd"].copy(), q_target_rad=record["q_target"].copy(),
-            tool_position_m=record["tool_position"].copy(), tool_rpy_rad=record["tool_rpy"].copy(),
-            mode=int(record["mode"]), error=bool(record["error"]), collision=bool(record["collision"]),
-            estop=bool(record["estop"]), enabled=bool(record["enabled"]),
-            protective_stop=bool(record["protective_stop"]), current_command_id=int(record["command_id"]),
-            timestamp_ms=int(record["timestamp_ms"]), received_ns=int(record["received_ns"]),
-        )  # fmt: skip
+        return x.decode_state(record)
 
     def move_to_joints(self, goal, speed_fraction: float = SETUP_SPEED_FRACTION, timeout_s: float = 60.0):
         """The slow set-up move (home, calibration) in the controller; ``request_stop`` brakes it."""
@@ -689,8 +666,8 @@ class ControllerProcess:
 
 
 class ServoSession:
-    """One episode's servo loop in the controller, seen from the main process (the ServoLoop interface
-    the episode runner uses: offer chunks, progress, need, executed actions, ticks, stop, the end)."""
+    """One episode's servo loop in the controller, seen from the main process: the ServoRunner the episode
+    runner drives (offer chunks, progress, need, executed actions, ticks, stop, the end)."""
 
     def __init__(self, controller: ControllerProcess, number: int, recorder=None, gripper=None):
         self.controller, self.number = controller, number
@@ -733,6 +710,11 @@ class ServoSession:
 
     def join(self, timeout: float | None = None) -> None:
         self.finished.wait(timeout)
+
+    def controller_figures(self) -> dict:
+        return {"process": True, "realtime": self.realtime, "realtime_granted": self.controller.realtime_granted,
+                "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run,
+                "cpu_percent": round(self.cpu_percent, 2), "stop_started_ns": self.stop_started_ns}  # fmt: skip
 
     # ------------------------------------------------------------------ chunks in
     def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
@@ -801,14 +783,10 @@ class ServoSession:
             finished = bool(ex["finished"]) and int(ex["session"]) == self.number
             count = int(ex["executed_count"])
             for i in range(self._executed_read, count):
-                e = ex["executed"][i % x.EXECUTED_RING]
-                kind = "urgent" if int(e["kind"]) == x.KIND_URGENT else "tail"
-                target = tuple(float(v) for v in e["target_q"])
-                self.executed.append(ExecutedAction(int(e["chunk_id"]), int(e["index"]), int(e["available_ns"]), kind,
-                                                    int(e["due_ns"]), int(e["start_ns"]), int(e["request_ns"]),
-                                                    target if np.all(np.isfinite(target)) else None))  # fmt: skip
+                executed, action = x.read_executed(ex["executed"][i % x.EXECUTED_RING])
+                self.executed.append(executed)
                 if self.recorder is not None:
-                    self.recorder.executed(int(e["start_ns"]), np.array(e["action"]), kind)
+                    self.recorder.executed(executed.start_ns, action, executed.kind)
             self._executed_read = max(self._executed_read, count)
             ticks = int(ex["tick_count"])
             for i in range(max(self._ticks_read, ticks - x.TICK_RING), ticks):

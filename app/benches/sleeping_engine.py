@@ -10,15 +10,22 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from app.config import Config
 from app.policy.engine import ChunkHandle, EngineSettings, InferenceError
 
+# The paper's real-robot shape: pi0.5's prefix and one denoising step on the GPU it was measured on.
+PAPER_T_VLM_S = 0.130
+PAPER_T_D_S = 0.020
+
 
 class SleepingEngine:
-    def __init__(self, cfg: Config, settings: EngineSettings, t_vlm_s: float = 0.130, t_d_s: float = 0.020):
+    def __init__(
+        self, cfg: Config, settings: EngineSettings, t_vlm_s: float = PAPER_T_VLM_S, t_d_s: float = PAPER_T_D_S
+    ):
         self.cfg, self.settings = cfg, settings
         self.t_vlm_s, self.t_d_s = t_vlm_s, t_d_s
         self._jobs: queue.Queue = queue.Queue(maxsize=1)
@@ -78,3 +85,15 @@ class SleepingEngine:
         if not handle.num_urgent:
             times.urgent_release_ns = times.tail_release_ns
         handle._release_all(chunk)
+
+
+@dataclass(frozen=True)
+class SleepingStandIn:
+    """What ``--sleeping-policy`` and the benches run in place of a policy: the engine above, whose T_VLM
+    and T_D are known exactly (the session tunes U from them rather than by measuring)."""
+
+    t_vlm_s: float = PAPER_T_VLM_S
+    t_d_s: float = PAPER_T_D_S
+
+    def build(self, cfg: Config, settings: EngineSettings) -> SleepingEngine:
+        return SleepingEngine(cfg, settings, self.t_vlm_s, self.t_d_s)

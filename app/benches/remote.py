@@ -14,31 +14,24 @@ from pathlib import Path
 
 import numpy as np
 
+from app.benches.latency import whole_chunks
+from app.benches.mock_episode import mock_episodes
 from app.config import Config
 from app.policy.engine import EngineSettings, InferenceEngine
 from app.policy.loading import load_policy
 from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
 from app.remote.proxy import DelayProxy
 from app.remote.server import start_server
-from app.runtime.bench import whole_chunks
-from app.runtime.episode import EpisodeRunner, connect_hardware
-from app.runtime.session import SimWorld, build_engine
 
 ROUND_TRIPS_MS = (0.0, 5.0, 20.0)
 
 
 def _episode(cfg: Config, loaded, seconds: float, runs: Path):
-    with SimWorld(cfg) as world:
-        run_cfg = world.config()
-        engine, params = build_engine(run_cfg, loaded, log=lambda *_: None)
-        hw = connect_hardware(run_cfg)
-        try:
-            EpisodeRunner(run_cfg, engine, hw, "press the button", runs, params).run(1.0)  # warm-up
-            result = EpisodeRunner(run_cfg, engine, hw, "press the button", runs, params).run(seconds)
-            encode = getattr(engine, "encode_send_ns", [])
-        finally:
-            engine.close()
-            hw.close()
+    with mock_episodes(cfg, runs, loaded) as episodes:
+        run_cfg = episodes.cfg
+        episodes.run(1.0)  # warm-up
+        result = episodes.run(seconds)
+        encode = getattr(episodes.engine, "encode_send_ns", [])
     full, aal, dbl = whole_chunks(result, run_cfg.policy.executed_actions)
     return {"aal_ms": aal, "dbl_ms": dbl,
             "network_ms": float(np.mean([c["network_ms"] for c in full])), "chunks": len(full),

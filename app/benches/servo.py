@@ -28,18 +28,74 @@ from pathlib import Path
 
 import numpy as np
 
+from app.benches.mock_episode import mock_episodes
+from app.benches.sleeping_engine import SleepingStandIn
 from app.config import Config
-from app.runtime.episode import EpisodeRunner, connect_hardware
-from app.runtime.servo_loop import OVERRUN_PERIODS
-from app.runtime.session import SimWorld, build_engine, synthetic_observation
+from app.control.kinematics import Nova2Kinematics
+from app.control.motion import MotionController
+from app.runtime.session import synthetic_observation
+from app.servo.controller_process import JOINT_LOG_EVERY, connect_and_enable
+from app.servo.loop import OVERRUN_PERIODS, ServoLoop
+from drivers.dobot.arm import NovaArm
 
 LOADS = ("idle", "inference", "full")
-SLEEPING_TIMES_S = (0.130, 0.020)
 SETTLE_S = 0.5
 IDLE_CAMERA_FPS = 5
 # The mock stands for a controller with its own real-time CPU: above the controller process, so its
 # replies (which each ServoJ waits for) and its arrival stamps do not wait behind the load.
 MOCK_REALTIME_PRIORITY = 90
+
+
+class ThreadedServoLoop(ServoLoop):
+    """The baseline: the same servo loop on a thread of the main process, beside the load."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._thread = threading.Thread(target=self.run, name="servo-loop", daemon=True)
+
+    def start(self) -> ThreadedServoLoop:
+        self._thread.start()
+        return self
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    def controller_figures(self) -> dict:
+        return {"process": False, "realtime": "a thread of the main process", "realtime_granted": False,
+                "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run,
+                "cpu_percent": round(100.0 * self.cpu_s / self.wall_s, 2) if self.wall_s else 0.0,
+                "stop_started_ns": self.stop_started_ns}  # fmt: skip
+
+
+class InProcessArm:
+    """The arm connected in the main process (a ServoArm): its episode's loop is a ThreadedServoLoop."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.arm = NovaArm(cfg.robot, cfg.safety.feedback_stale_s, cfg.safety.max_queue_lag)
+        try:
+            connect_and_enable(self.arm, cfg)
+        except BaseException:
+            self.arm.close()
+            raise
+
+    def state(self):
+        return self.arm.state()
+
+    def start_servo(self, recorder=None, gripper=None) -> ThreadedServoLoop:
+        kinematics = Nova2Kinematics(self.cfg.robot.tool_offset, self.cfg.robot.joint_limits_rad)
+        ticks = [0]
+
+        def log_joints(now_ns: int, state, q) -> None:  # the controller process logs every 4th tick too
+            ticks[0] += 1
+            if ticks[0] % JOINT_LOG_EVERY == 0:
+                recorder.joints(now_ns, state.q_rad, q)
+
+        return ThreadedServoLoop(self.cfg, self.arm, MotionController(self.cfg, kinematics), gripper, recorder,
+                                 log_joints if recorder is not None else None).start()  # fmt: skip
+
+    def close(self) -> None:
+        self.arm.close()
 
 
 class BackToBackSampler:
@@ -100,21 +156,19 @@ def period_figures(arrivals_ns, period_s: float) -> dict:
 def run_one(cfg: Config, loaded, servo: str, load: str, realtime: bool, seconds: float, runs_dir: Path) -> dict:
     run_cfg = _run_cfg(cfg, load, realtime)
     sampler = None
-    with SimWorld(run_cfg, mock_realtime_priority=MOCK_REALTIME_PRIORITY) as world:
-        world_cfg = world.config()
-        engine, params = build_engine(world_cfg, None, SLEEPING_TIMES_S, log=lambda *_: None)
-        hw = connect_hardware(world_cfg, SimWorld.synthetic_factory, servo=servo)
+    arm = InProcessArm if servo == "thread" else None
+    with mock_episodes(run_cfg, runs_dir, stand_in=SleepingStandIn(), arm=arm,
+                       mock_realtime_priority=MOCK_REALTIME_PRIORITY) as episodes:  # fmt: skip
         try:
             if load != "idle":
-                sampler = BackToBackSampler(world_cfg, loaded).start()
+                sampler = BackToBackSampler(episodes.cfg, loaded).start()
             started_ns = time.monotonic_ns()
-            result = EpisodeRunner(world_cfg, engine, hw, "press the button", runs_dir, params).run(seconds)
+            result = episodes.run(seconds)
         finally:
             chunk_ms = sampler.stop() if sampler is not None else None
-            engine.close()
-            hw.close()
-        servoj = world.mock.call("arrivals", "servoj", started_ns)
-        alarms = world.mock.call("alarms")
+            episodes.close()
+        servoj = episodes.world.mock.call("arrivals", "servoj", started_ns)
+        alarms = episodes.world.mock.call("alarms")
     # streaming until the time limit (the controlled stop's ticks are braking, not the timing measured)
     steady = [t for t in servoj if servoj[0] + SETTLE_S * 1e9 <= t <= started_ns + seconds * 1e9] if servoj else []
     granted = servo == "process" and result.controller["realtime_granted"]

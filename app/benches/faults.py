@@ -1,6 +1,6 @@
 """`nova-uad bench faults`: every fault on the mock, in a fresh episode, while the arm moves fast.
 
-Each row is one episode of its own process (``python -m app.runtime.fault_bench episode ...``)
+Each row is one episode of its own process (``python -m app.benches.faults episode ...``)
 against a mock controller the bench starts (a child process). The stand-in policy sweeps joint 1
 back and forth at 80% of its velocity limit (or of the tool-speed limit, where that is stricter),
 so braking is real. About 1.5 s in, the fault is
@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -128,7 +129,7 @@ FAULTS: tuple[FaultCase, ...] = (
               "safety.camera_stale_s"),
     FaultCase("gripper silent", "episode", ("gripper silent",), "silence", "stop: gripper: ...", BRAKE,
               "gripper.reply_timeout_s"),
-    FaultCase("CAN bus-off", "episode", ("bus-off",), "packet", "stop: gripper: ... bus-off", BRAKE),
+    FaultCase("CAN bus-off", "episode", ("bus-off",), "packet", "stop: gripper: ... CAN send failed", BRAKE),
     FaultCase("full disk", "episode", ("disk",), "packet", "stop: disk almost full", BRAKE),
     FaultCase("NaN action", "episode", ("nan",), "packet", "stop: inference failed / a non-finite action", BRAKE),
     FaultCase("chunk leaves the workspace box", "episode", ("box",), "packet", "stop: ... outside the workspace box",
@@ -171,10 +172,10 @@ def _sweep_engine(cfg: Config, case: FaultCase):
     """The sleeping stand-in with actions that sweep joint 1 at 80% of its velocity limit."""
     # 80% of joint 1's limit, or of the tool-speed limit at the tool's distance from joint 1's axis
     # (at the home pose the tool-speed limit is the stricter one).
+    from app.benches.sleeping_engine import SleepingEngine
     from app.control.kinematics import Nova2Kinematics
     from app.control.safety import SafetyLimits
     from app.policy.engine import EngineSettings
-    from app.runtime.sleeping_engine import SleepingEngine
 
     tool = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad).fk(np.asarray(cfg.robot.home_joints_rad))
     radius = max(float(np.hypot(*tool.translation[:2])), 1e-3)
@@ -222,7 +223,6 @@ def _sweep_engine(cfg: Config, case: FaultCase):
 
 def run_fault_episode(args) -> int:
     """One episode with the fault injected in this process at INJECT_AT_S (the bench does the rest)."""
-    from app.runtime import episode as episode_module
     from app.runtime.episode import EpisodeRunner, connect_hardware
     from app.runtime.session import SimWorld
 
@@ -231,7 +231,12 @@ def run_fault_episode(args) -> int:
     out = Path(args.out)
     engine, fail = _sweep_engine(cfg, case)
     hw = connect_hardware(cfg, SimWorld.synthetic_factory)
-    runner = EpisodeRunner(cfg, engine, hw, "sweep", out, {"mode": cfg.uad.mode, "policy": "sweep"})
+    disk_full = threading.Event()
+
+    def free_disk_bytes(path: Path) -> int:  # the episode's disk-space probe: 1 byte free once injected
+        return 1 if disk_full.is_set() else shutil.disk_usage(path).free
+
+    runner = EpisodeRunner(cfg, engine, hw, "sweep", out, {"mode": cfg.uad.mode, "policy": "sweep"}, free_disk_bytes)
     (out / "controller.pid").write_text(str(hw.arm.pid))
 
     def inject() -> None:
@@ -241,16 +246,10 @@ def run_fault_episode(args) -> int:
             hw.cameras["front"].camera.stalled = True
         elif what == "gripper silent":
             hw.simulated_gripper.silent = True
-        elif what == "bus-off":
-            import can
-
-            def bus_off(*_a, **_k):
-                raise can.CanOperationError("bus-off (injected)")
-
-            hw.gripper.gripper.move = hw.gripper.gripper.status = bus_off
+        elif what == "bus-off":  # the app's CAN controller leaves the bus: python-can refuses every send
+            hw.gripper.gripper.network.bus.shutdown()
         elif what == "disk":
-            real = episode_module.shutil.disk_usage
-            episode_module.shutil.disk_usage = lambda p: type(real(p))(real(p).total, real(p).total - 1, 1)
+            disk_full.set()
         elif what in ("nan", "ik", "box"):
             fail[what] = True
         elif what == "inference fails":
@@ -481,7 +480,7 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
     out.mkdir(parents=True)
     with MockProcess(MockSettings(firmware=cfg.robot.firmware, initial_joints_rad=tuple(cfg.robot.home_joints_rad))) \
             as mock:  # fmt: skip
-        args = [sys.executable, "-m", "app.runtime.fault_bench", "episode", "--fault", case.name, "--config",
+        args = [sys.executable, "-m", "app.benches.faults", "episode", "--fault", case.name, "--config",
                 str(cfg_path), "--dashboard-port", str(mock.dashboard_port), "--feedback-port",
                 str(mock.feedback_port), "--out", str(out)]  # fmt: skip
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=out,
@@ -721,7 +720,7 @@ def main_fault_bench(args, cfg_path: Path) -> int:
 
 
 def _episode_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="python -m app.runtime.fault_bench episode")
+    p = argparse.ArgumentParser(prog="python -m app.benches.faults episode")
     p.add_argument("--fault", required=True)
     p.add_argument("--config", default=str(CONFIG_DIR / "sim.yaml"))
     p.add_argument("--dashboard-port", type=int, required=True)

@@ -26,9 +26,9 @@ import numpy as np
 import torch
 
 from app.config import Config
+from app.metrics.timeline import ChunkTiming, expert_step_windows
 from app.policy.loading import LoadedPolicy, apply_torch_threads, load_policy
 from app.policy.uad import ChunkTimes, UADSchedule, sample_chunk
-from app.runtime.timeline import ChunkTiming, expert_step_windows
 
 FULL_SIZE_REPEATS = 2  # a full-size chunk takes many seconds on a CPU
 TINY_REPEATS = 20

@@ -8,7 +8,7 @@ real CPU load next to the servo loop (the figures that decide threads versus a p
 
 Per mode it prints the measured AAL beside the Appendix-B model's AAL computed from the same
 run's measured T_VLM and T_D (timeline.analytic_aal_ms, Eq. 10 / 11), their ratio, the stops per
-chunk and the commanded joints' mean squared jerk (app.runtime.smoothness), and for UAD the
+chunk and the commanded joints' mean squared jerk (app.metrics.smoothness), and for UAD the
 commanded speed at the start of action U against vanilla's at the same action. RTC has no model
 figure: Appendix B models one inference per S actions starting when the controller needs them,
 while RTC starts the next inference during execution (its ideal-overlap floor is 0).
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from app.benches.mock_episode import mock_episodes
+from app.benches.sleeping_engine import SleepingStandIn
 from app.config import Config
-from app.runtime.episode import EpisodeRunner, connect_hardware
-from app.runtime.session import SimWorld, build_engine
-from app.runtime.timeline import analytic_aal_ms
+from app.metrics.timeline import analytic_aal_ms
 
 MODES = (("vanilla", {"uad.mode": "vanilla"}), ("n1", {"uad.mode": "n1"}), ("rtc", {"uad.mode": "rtc"}),
          ("uad", {"uad.mode": "uad"}), ("uad-u1", {"uad.mode": "uad", "uad.num_urgent": 1}),
@@ -52,7 +52,10 @@ def _with(cfg: Config, sets: dict) -> Config:
     return dataclasses.replace(cfg, uad=uad)
 
 
-def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping=(0.130, 0.020)) -> dict:
+PAPER_SHAPED = SleepingStandIn()
+
+
+def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping: SleepingStandIn = PAPER_SHAPED) -> dict:
     loaded = None
     if policy == "tiny":
         from app.policy.loading import load_policy
@@ -73,22 +76,15 @@ def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping=(0.130,
     with tempfile.TemporaryDirectory(prefix="nova-uad-latency-") as runs:
         for name, sets in MODES:
             mode_cfg = _with(cfg, sets)
-            with SimWorld(mode_cfg) as world:
-                run_cfg = world.config()
-                engine, params = build_engine(run_cfg, loaded, sleeping if policy == "sleeping" else None,
-                                              log=lambda *_: None)  # fmt: skip
-                hw = connect_hardware(run_cfg, SimWorld.synthetic_factory)
-                try:
-                    # a short warm-up episode, left out of the figures as in the paper; then back to the home pose,
-                    # so that every mode's episode moves the same joints (joint speed depends on the pose: from
-                    # where each warm-up ended, vanilla's and UAD's speeds at action U differed by 2-3%)
-                    EpisodeRunner(run_cfg, engine, hw, "press the button", Path(runs), params).run(1.0)
-                    if hasattr(hw.arm, "move_to_joints"):
-                        hw.arm.move_to_joints(np.asarray(run_cfg.robot.home_joints_rad, dtype=float))
-                    result = EpisodeRunner(run_cfg, engine, hw, "press the button", Path(runs), params).run(seconds)
-                finally:
-                    engine.close()
-                    hw.close()
+            stand_in = sleeping if policy == "sleeping" else None
+            with mock_episodes(mode_cfg, Path(runs), loaded, stand_in) as episodes:
+                run_cfg, params = episodes.cfg, episodes.parameters
+                # a short warm-up episode, left out of the figures as in the paper; then back to the home pose,
+                # so that every mode's episode moves the same joints (joint speed depends on the pose: from
+                # where each warm-up ended, vanilla's and UAD's speeds at action U differed by 2-3%)
+                episodes.run(1.0)
+                episodes.hw.arm.move_to_joints(np.asarray(run_cfg.robot.home_joints_rad, dtype=float))
+                result = episodes.run(seconds)
             chunks, aal, dbl = whole_chunks(result, run_cfg.policy.executed_actions)
             row = {
                 "mode": name, "aal_ms": aal, "dbl_ms": dbl, "chunks": len(chunks),

@@ -12,98 +12,22 @@ way), and the label prompt. Each finished episode is appended to ``episodes.json
 from __future__ import annotations
 
 import contextlib
-import queue
 import shutil
-import sys
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
+from app.commands.console import END_KEY, Operator
 from app.config import DEFAULT_CONFIG, Config, dump_yaml, load_config, require_calibration
 from app.control.safety import SafetyViolation
 from app.errors import StopSignal, UserError
-from app.logging.records import RunDir, checkpoint_identity, code_version
+from app.logging.records import RUN_START_FREE_DISK_BYTES, RunDir, checkpoint_identity, code_version
 from drivers.dobot.protocol import DobotError
 from tasks import Task, get_task
 
-MIN_FREE_DISK_BYTES = 2 * 1024**3
-END_KEY = "e"
 DEFAULT_EPISODES = 20  # a new run's --episodes; a resumed run keeps its own
-PIPED_PROGRESS_PERIOD_S = 5.0  # without a terminal: one progress line this often instead of a live status line
-
-
-class Operator:
-    """Prompts on the terminal; lines come from a reader thread so the episode can watch for END_KEY."""
-
-    def __init__(self, interactive: bool, stream_in=None, stream_out=None):
-        self.interactive = interactive
-        self.out = stream_out or sys.stdout
-        self._lines: queue.Queue = queue.Queue()
-        self._peeked: str | None = None
-        self._last_progress = -PIPED_PROGRESS_PERIOD_S
-        if interactive:
-            source = stream_in or sys.stdin
-            threading.Thread(target=self._read, args=(source,), daemon=True, name="operator-input").start()
-
-    def _read(self, source) -> None:
-        for line in source:
-            self._lines.put(line.rstrip("\n"))
-        self._lines.put(None)  # end of input
-
-    def say(self, text: str) -> None:
-        print(text, file=self.out, flush=True)
-
-    def ask(self, prompt: str) -> str:
-        self.out.write(prompt)
-        self.out.flush()
-        if self._peeked is not None:
-            line, self._peeked = self._peeked, None
-        else:
-            line = self._lines.get()
-        if line is None:
-            raise UserError("input ended (stdin closed) while waiting for the operator")
-        return line.strip()
-
-    def end_requested(self) -> bool:
-        """True (and consumed) if the next typed line is END_KEY; other lines are kept for the prompts."""
-        if not self.interactive:
-            return False
-        if self._peeked is None:
-            try:
-                self._peeked = self._lines.get_nowait()
-            except queue.Empty:
-                return False
-        if self._peeked is not None and self._peeked.strip().lower() == END_KEY:
-            self._peeked = None
-            return True
-        return False
-
-    def status(self, text: str) -> None:
-        """A live status line on a terminal; piped (systemd, CI, tee), one line every few seconds."""
-        if self.out.isatty():
-            self.out.write("\r" + text.ljust(100)[:100])
-            self.out.flush()
-            return
-        now = time.monotonic()
-        if text and now - self._last_progress >= PIPED_PROGRESS_PERIOD_S:
-            self._last_progress = now
-            self.say(text)
-
-    def label(self) -> tuple[str | None, str]:
-        if not self.interactive:
-            return None, ""
-        choices = {"s": "success", "f": "failure", "d": "discard"}
-        while True:
-            answer = self.ask("label this episode: [s]uccess, [f]ailure or [d]iscard? ").lower()
-            if answer in choices or answer in choices.values():
-                label = choices.get(answer, answer)
-                break
-            self.say(f"  please answer s, f or d (got {answer!r})")
-        note = self.ask("note (optional, Enter to skip): ")
-        return label, note
 
 
 def preflight(cfg: Config, hw, run_base: Path, say) -> None:
@@ -123,7 +47,7 @@ def preflight(cfg: Config, hw, run_base: Path, say) -> None:
                 time.sleep(0.05)
         say(f"pre-flight: camera {name} delivering {frame.shape[1]}x{frame.shape[0]}")
     free = shutil.disk_usage(run_base).free
-    if free < MIN_FREE_DISK_BYTES:
+    if free < RUN_START_FREE_DISK_BYTES:
         raise UserError(f"pre-flight: only {free / 1024**3:.1f} GiB free under {run_base}")
     say(f"pre-flight: {free / 1024**3:.0f} GiB free for recordings")
 
@@ -170,7 +94,7 @@ def _resume_target(args, run: RunDir) -> int:
 
 
 def _warn_without_bringup(cfg: Config, say) -> None:
-    from app.bringup import bringup_passed, bringup_record_path
+    from app.commands.bringup import bringup_passed, bringup_record_path
 
     if not bringup_passed(cfg.robot.id):
         say(f"WARNING: no passed bring-up record {bringup_record_path(cfg.robot.id)} for robot {cfg.robot.id}: the "
@@ -233,10 +157,10 @@ def run_task_command(args) -> int:
                 if answer.lower() != "yes":
                     raise UserError("instruction not confirmed; nothing was run")
             loaded = None
-            if not args.sleeping_policy and not cfg.policy.remote:
+            if args.stand_in is None and not cfg.policy.remote:
                 loaded = load_policy(cfg.policy)
                 say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
-            engine, parameters = build_engine(run_cfg, loaded, (0.13, 0.02) if args.sleeping_policy else None, say)
+            engine, parameters = build_engine(run_cfg, loaded, args.stand_in, say)
             if run is None:
                 ckpt = checkpoint_identity(resolve(cfg.policy.checkpoint_dir)) if loaded is not None else None
                 created = datetime.now(UTC).isoformat(timespec="seconds")

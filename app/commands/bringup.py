@@ -70,7 +70,7 @@ class Guide:
         self.say = say
         self.timeout_s = MOCK_TIMEOUT_S if mock_process is not None else OPERATOR_TIMEOUT_S
         if mock_process is None:
-            from app.runtime.operator import Operator
+            from app.commands.console import Operator
 
             self._operator = Operator(interactive=True)
 
@@ -198,7 +198,7 @@ def step_drag_button(arm, cfg: Config, guide: Guide) -> dict:
 def step_joint_moves(arm, cfg: Config, guide: Guide) -> dict:
     from app.control.kinematics import Nova2Kinematics
     from app.control.safety import SafetyViolation
-    from app.setup_moves import move_paced
+    from app.control.setup_moves import move_paced
 
     r = cfg.robot
     kinematics = Nova2Kinematics(r.tool_offset, r.joint_limits_rad)
@@ -274,9 +274,9 @@ def step_gripper(arm, cfg: Config, guide: Guide) -> dict:
             time.sleep(1.0)
             guide.confirm(f"  the gripper should {word} now (tool DO {g.tool_do_index}; no status frames on tool DO)")
         return {"checked": True, "kind": "tool_do", "status_frames": False}
+    from app.runtime.gripper_factory import start_simulated_node
     from drivers.gripper.base import GripperFault, GripperSetupError, GripperTimeout
     from drivers.gripper.cia402 import Cia402Gripper
-    from drivers.gripper.factory import start_simulated_node
 
     simulated = start_simulated_node(g) if g.can_interface == "virtual" else None
     try:
@@ -320,7 +320,7 @@ STEPS = (
 
 
 def run_bringup(cfg: Config, args, say=print) -> int:
-    from app.doctor import robot_under_check
+    from app.commands.doctor import robot_under_check
     from drivers.dobot.arm import NovaArm
 
     record = {"robot_id": cfg.robot.id, "date": datetime.now(UTC).isoformat(timespec="seconds"),

@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.commands.console import END_KEY, Operator
 from app.config import dump_yaml, load_config
 from app.errors import StopSignal, UserError
-from app.runtime.operator import END_KEY, Operator
 from tasks import get_task
 
 DEFAULT_REPO_PREFIX = "local/nova2"

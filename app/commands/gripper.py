@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(action: str, cfg) -> int:
+    from app.runtime.gripper_factory import start_simulated_node
     from drivers.gripper.cia402 import Cia402Gripper, scan
-    from drivers.gripper.factory import start_simulated_node
 
     simulated = start_simulated_node(cfg) if cfg.can_interface == "virtual" else None
     where = f"{cfg.can_interface}:{cfg.can_channel}" + (" (the mock's node)" if simulated else "")
