@@ -19,7 +19,9 @@ main or the controller process). Then, per row:
   had exited as the survivor sees it (a zombie, or the controller reparented; the kernel frees a large
   process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
   unreachable or out-of-box target, a failing inference), the release of the first chunk carrying it
-  (a stalled one: its request); for a hung controller process, its last ServoJ the mock received;
+  (a stalled one: its request); for a CAN bus-off, python-can's receive thread failing on it (a send
+  fails at once, but the app sends only when the gripper's target changes); for a hung controller
+  process, its last ServoJ the mock received;
   otherwise the injection. Where
   no command of the stop reached the mock within a servo period of the app's decision (the link was
   down or blocked), the controller process's own stamp of its decision is shown, marked ``*``;
@@ -129,7 +131,7 @@ FAULTS: tuple[FaultCase, ...] = (
               "safety.camera_stale_s"),
     FaultCase("gripper silent", "episode", ("gripper silent",), "silence", "stop: gripper: ...", BRAKE,
               "gripper.reply_timeout_s"),
-    FaultCase("CAN bus-off", "episode", ("bus-off",), "packet", "stop: gripper: ... CAN send failed", BRAKE),
+    FaultCase("CAN bus-off", "episode", ("bus-off",), "packet", "stop: gripper: ... CAN receive stopped", BRAKE),
     FaultCase("full disk", "episode", ("disk",), "packet", "stop: disk almost full", BRAKE),
     FaultCase("NaN action", "episode", ("nan",), "packet", "stop: inference failed / a non-finite action", BRAKE),
     FaultCase("chunk leaves the workspace box", "episode", ("box",), "packet", "stop: ... outside the workspace box",
@@ -246,7 +248,8 @@ def run_fault_episode(args) -> int:
             hw.cameras["front"].camera.stalled = True
         elif what == "gripper silent":
             hw.simulated_gripper.silent = True
-        elif what == "bus-off":  # the app's CAN controller leaves the bus: python-can refuses every send
+        elif what == "bus-off":  # the app's CAN controller leaves the bus: python-can refuses to send or receive
+            hw.gripper.gripper.on_bus_error(lambda: fail.setdefault("evidence_ns", time.monotonic_ns()))
             hw.gripper.gripper.network.bus.shutdown()
         elif what == "disk":
             disk_full.set()
@@ -271,7 +274,7 @@ def run_fault_episode(args) -> int:
             (out / "silence_from_ns").write_text(str(hw.cameras["front"].last_frame_ns))
         elif case.inject[0] == "gripper silent":
             (out / "silence_from_ns").write_text(str(hw.gripper.gripper.last_status_ns))
-        elif "evidence_ns" in fail:  # a policy fault: the first chunk carrying it (a stall: its request)
+        elif "evidence_ns" in fail:  # a policy fault: its first chunk (a stall: its request); a bus-off: its error
             (out / "evidence_ns").write_text(str(fail["evidence_ns"]))
     print(json.dumps({"stop_reason": result.stop_reason, "faulted": result.faulted}), flush=True)
     return 1 if result.faulted else 0

@@ -27,6 +27,9 @@ class GripperWorker:
         self._thread = threading.Thread(target=self._run, daemon=True, name="gripper")
 
     def start(self) -> GripperWorker:
+        on_bus_error = getattr(self.gripper, "on_bus_error", None)
+        if on_bus_error is not None:  # a failed bus is reported at once, not at the next status poll
+            on_bus_error(self._wake.set)
         self._thread.start()
         return self
 

@@ -129,6 +129,21 @@ def scan(cfg: GripperConfig, listen_s: float) -> list[int]:
         network.disconnect()
 
 
+class _ReceiveThreadWatch(can.Listener):
+    """Told by python-can's receive thread of the error that ends it (the bus went off, the interface closed)."""
+
+    def __init__(self, callbacks: list):
+        self.callbacks = callbacks
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        for callback in list(self.callbacks):
+            callback()
+        raise NotImplementedError  # reported, not handled: the thread ends, as it does without this listener
+
+
 class Cia402Gripper:
     """One CiA 402 gripper node; the constructor brings it up to NMT OPERATIONAL, profile position."""
 
@@ -142,6 +157,8 @@ class Cia402Gripper:
         # 0.2 s; a config that allows its node longer replies (the sim's, for a loaded machine) allows this too.
         self.node.TIMEOUT_CHECK_TPDO = max(self.node.TIMEOUT_CHECK_TPDO, cfg.reply_timeout_s)
         self.network.add_node(self.node)
+        self._bus_error_callbacks: list = []
+        self.network.notifier.add_listener(_ReceiveThreadWatch(self._bus_error_callbacks))
         self._lock = threading.Lock()
         self._heartbeat_at: float | None = None  # time.monotonic() of the last heartbeat
         self._heartbeat_state: str | None = None  # the NMT state it reported
@@ -156,7 +173,10 @@ class Cia402Gripper:
             raise
 
     def close(self) -> None:
-        self.network.disconnect()
+        try:
+            self.network.disconnect()
+        except (can.CanError, OSError):  # re-raised by canopen after its clean-up: the receive thread's error,
+            pass  # which status() and move() have reported already
 
     # -- bring-up -----------------------------------------------------------------------------
     def _bring_up(self) -> None:
@@ -310,9 +330,18 @@ class Cia402Gripper:
         }
 
     # -- supervision --------------------------------------------------------------------------
+    def on_bus_error(self, callback) -> None:
+        """Call ``callback()`` (from python-can's receive thread) when receiving stops on an error; the next
+        status or move then raises."""
+        self._bus_error_callbacks.append(callback)
+
     def _check_alive(self) -> None:
-        """Raise on EMCY, heartbeat loss, NMT state, stale status or the statusword's fault bit."""
+        """Raise on a failed CAN receive, EMCY, heartbeat loss, NMT state, stale status or the fault bit."""
         c = self.cfg.canopen
+        try:
+            self.network.check()  # canopen re-raises what ended python-can's receive thread
+        except Exception as exc:
+            raise GripperFault(f"{self.label}: CAN receive stopped: {type(exc).__name__}: {exc}") from None
         if self.node.emcy.active:
             e = self.node.emcy.active[-1]
             raise GripperFault(f"{self.label}: EMCY {describe_error(e.code, e.register)}")

@@ -347,3 +347,18 @@ def test_bus_off_on_the_cia402_node_reaches_the_watchdogs(gripper, sim, monkeypa
     finally:
         worker.stop()
     assert error is not None and "bus-off" in error and "\n" not in error
+
+
+# python-can's receive thread ends by raising the bus's error (threading prints it); the test checks the report
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_bus_that_stops_receiving_is_reported_without_a_send(gripper, sim):
+    """The app's CAN interface goes away (bus-off, unplugged): python-can's receive thread ends on the error,
+    and the worker reports that, not the heartbeat or status silence that follows it a timeout later."""
+    gripper.enable()
+    worker = GripperWorker(gripper).start()
+    try:
+        gripper.network.bus.shutdown()
+        error = _error_of(worker)
+    finally:
+        worker.stop()
+    assert error is not None and "CAN receive stopped: CanOperationError" in error and "\n" not in error
