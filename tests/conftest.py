@@ -1,4 +1,6 @@
+import atexit
 import os
+import shutil
 import socket
 import tempfile
 
@@ -9,6 +11,7 @@ from app.policy.tiny import make_tiny_policy
 
 # Tuned-U results and other caches go to a throw-away folder, never the developer's ~/.cache.
 os.environ["NOVA_UAD_CACHE"] = tempfile.mkdtemp(prefix="nova-uad-test-cache-")
+atexit.register(shutil.rmtree, os.environ["NOVA_UAD_CACHE"], ignore_errors=True)
 
 
 @pytest.fixture

@@ -56,13 +56,17 @@ PAPER_SHAPED = SleepingStandIn()
 
 
 def run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping: SleepingStandIn = PAPER_SHAPED) -> dict:
+    with tempfile.TemporaryDirectory(prefix="nova-uad-bench-") as tmp:  # the tiny checkpoint, while it runs
+        return _run_latency_bench(cfg, seconds, policy, sleeping, Path(tmp))
+
+
+def _run_latency_bench(cfg: Config, seconds: float, policy: str, sleeping: SleepingStandIn, tmp: Path) -> dict:
     loaded = None
     if policy == "tiny":
         from app.policy.loading import load_policy
         from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
 
-        tmp = Path(tempfile.mkdtemp(prefix="nova-uad-bench-"))
-        ckpt = make_tiny_policy(tmp, cfg)
+        ckpt = make_tiny_policy(tmp / "tiny", cfg)
         policy_cfg = dataclasses.replace(
             cfg.policy, checkpoint_dir=str(ckpt), tokenizer_dir=str(ckpt / TOKENIZER_SUBDIR)
         )

@@ -184,12 +184,6 @@ def run_servo_bench(cfg: Config, loads, servos, realtime: str, seconds: float) -
     from app.policy.loading import load_policy
     from app.policy.tiny import TOKENIZER_SUBDIR, make_tiny_policy
 
-    loaded = None
-    if any(load != "idle" for load in loads):
-        ckpt = make_tiny_policy(Path(tempfile.mkdtemp(prefix="nova-uad-bench-servo-")), cfg)
-        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(
-            cfg.policy, checkpoint_dir=str(ckpt), tokenizer_dir=str(ckpt / TOKENIZER_SUBDIR)))  # fmt: skip
-        loaded = load_policy(cfg.policy)
     variants = []
     for servo in servos:
         if servo == "thread":
@@ -197,10 +191,18 @@ def run_servo_bench(cfg: Config, loads, servos, realtime: str, seconds: float) -
         else:
             variants += [("process", rt) for rt in ((True, False) if realtime == "both" else (realtime == "on",))]
     rows = []
-    with tempfile.TemporaryDirectory(prefix="nova-uad-bench-servo-runs-") as runs:
+    with tempfile.TemporaryDirectory(prefix="nova-uad-bench-servo-") as tmp:  # the checkpoint and the runs
+        loaded = None
+        if any(load != "idle" for load in loads):
+            ckpt = make_tiny_policy(Path(tmp) / "tiny", cfg)
+            cfg = dataclasses.replace(cfg, policy=dataclasses.replace(
+                cfg.policy, checkpoint_dir=str(ckpt), tokenizer_dir=str(ckpt / TOKENIZER_SUBDIR)))  # fmt: skip
+            loaded = load_policy(cfg.policy)
+        runs = Path(tmp) / "runs"
+        runs.mkdir()
         for load in loads:
             for servo, rt in variants:
-                rows.append(run_one(cfg, loaded, servo, load, rt, seconds, Path(runs)))
+                rows.append(run_one(cfg, loaded, servo, load, rt, seconds, runs))
     return {"runs": rows}
 
 
