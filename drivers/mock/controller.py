@@ -375,11 +375,14 @@ class MockController:
         self.settings.tcp_mode = tcp
 
     def set_joints(self, q_rad) -> None:
-        """Place the arm (as if moved by hand: disabled or in drag mode)."""
+        """Move the arm by hand. Disabled or in drag mode it stays where it is put. While the servo holds it
+        (enabled, running, paused) it is a shove: the joints move, the controller's reference (QTarget) does
+        not, and the servo pulls them back within its limits; a queued ServoJ still starts from the reference."""
         with self._lock:
             self.q = np.asarray(q_rad, dtype=float).copy()
-            self.reference = self.q.copy()
             self.qd = np.zeros(6)
+            if self.mode not in (m.ENABLE, m.RUNNING, m.PAUSE):
+                self.reference = self.q.copy()
 
     def script_hand(self, script: HandScript | dict | None = None) -> None:
         """Let a scripted hand move the arm whenever it enters drag mode (None: no hand)."""

@@ -189,3 +189,17 @@ def test_every_command_is_timestamped_on_arrival(arm, mock):
     assert len(servoj) == 5 and all(start <= t <= time.monotonic_ns() for t in servoj)
     assert np.all(np.diff(servoj) > 0)
     assert len(mock.arrivals("Stop", since_ns=start)) == 1
+
+
+def test_a_shove_while_the_servo_holds_moves_the_joints_not_the_reference(arm, mock):
+    """Pushed 0.3 rad while enabled, the arm's joints move but the controller's reference (QTarget) stays: a
+    ServoJ along the old path afterwards is an ordinary command, not a jump the controller must refuse, and
+    the servo brings the joints back. In drag mode the hand's placing is where the arm stays (above)."""
+    arm.enable()
+    assert wait_until(lambda: arm.state().enabled)
+    mock.set_joints(HOME + 0.3)
+    assert wait_until(lambda: np.allclose(arm.state().q_rad, HOME + 0.3, atol=0.05))
+    assert np.allclose(arm.state().q_target_rad, HOME, atol=1e-6)
+    arm.servo_j(HOME, 0.008, 50, 500)
+    assert wait_until(lambda: np.allclose(arm.state().q_rad, HOME, atol=1e-3))
+    assert mock.snapshot(1)["overspeed_alarms"] == 0
