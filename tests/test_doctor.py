@@ -87,6 +87,17 @@ def test_real_config_names_every_missing_piece_and_the_closed_robot_quickly(clos
     assert time.monotonic() - start < 60  # no check waits for an OS-level timeout
 
 
+def checks_once_free(robot, timeout_s: float = 5.0):
+    """check_dashboard once the mock has noticed that the previous client (the other one, or the last check)
+    left: until then it turns a new client away, as the real controller does."""
+    deadline = time.monotonic() + timeout_s
+    checks = check_dashboard(robot, 0.5)
+    while len(checks) == 1 and "one client at a time" in checks[0].detail and time.monotonic() < deadline:
+        time.sleep(0.05)
+        checks = check_dashboard(robot, 0.5)
+    return checks
+
+
 def test_a_dashboard_held_by_another_client_is_said_plainly():
     cfg = load_config(CONFIG_DIR / "sim.yaml")
     with MockController() as mock:
@@ -99,11 +110,10 @@ def test_a_dashboard_held_by_another_client_is_said_plainly():
         finally:
             other.close()
         assert not taken.ok and "one client at a time" in taken.detail
-        time.sleep(0.3)  # the mock notices the other client left
-        ok, errors = check_dashboard(robot, 0.5)
+        ok, errors = checks_once_free(robot)
         assert ok.ok and errors.ok
         mock.enter_error(22)
-        _, errors = check_dashboard(robot, 0.5)
+        _, errors = checks_once_free(robot)
         assert not errors.ok and "22" in errors.detail
         mock.press_estop(True)
         feedback = check_feedback(robot, 0.5)
