@@ -63,8 +63,16 @@ def test_joints_lag_the_commanded_ones_under_the_speed_and_acceleration_limits(a
     arm.enable()
     speed = 1.0  # rad/s on joint 1, under the mock's limit
     targets = [HOME + np.array([speed * 0.008 * i, 0, 0, 0, 0, 0]) for i in range(1, 51)]
-    stream(arm, targets)
-    state = arm.state()
+    # All 50 queued at once: the controller runs them one per t by its own clock, so the lag read
+    # mid-motion does not depend on when this thread gets the CPU (streamed one by one, a late send
+    # let the queue run dry and the joints catch up on a loaded machine).
+    for q in targets:
+        assert arm.motion.request(p.servo_j(q, 0.008, 50, 500)).code == 0
+    mid_motion = HOME[0] + 0.15  # past the 33 ms acceleration transient, 0.25 rad before the end
+    deadline = time.monotonic() + 3.0
+    while (state := arm.state()).q_target_rad[0] < mid_motion and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert mid_motion <= state.q_target_rad[0] < targets[-1][0], "sampled while the queue still runs"
     lag = state.q_target_rad[0] - state.q_rad[0]
     assert 0.002 < lag < 0.05, f"measured joint 1 lags the reference by {lag} rad"
     assert 0.5 < state.qd_rad_s[0] <= 1.05
