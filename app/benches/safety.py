@@ -16,11 +16,13 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
 
 from app.config import CONFIG_DIR, Config, load_config
 from app.control.kinematics import IKError, Nova2Kinematics
 from app.control.motion import MotionController, make_streamer
 from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
+from app.control.streamer import BrakingStop
 
 TOLERANCE = 1e-6  # rounding of sampled positions and finite differences
 BRAKE_TICKS = 1000  # 8 s: far more than any stop within the limits needs
@@ -190,6 +192,28 @@ def braking_margin_keeps_the_arm_inside(direction: list, speed: float, half_size
         assert inside(s, q, limits), f"{np.round(s.kinematics.fk(q).translation, 4)} outside {box}"
 
 
+def quick_stop_bound_holds(velocity_fraction: list, acceleration_fraction: list, scale: float) -> None:
+    """From any speed and acceleration within the limits, the braking margin's quick bound (no Ruckig) is
+    no shorter than Ruckig's stop to rest, and no joint travels further while stopping than it says."""
+    s = setup(scale)
+    streamer = make_streamer(s.cfg, s.limits)
+    v = np.array(velocity_fraction) * s.limits.max_velocity_rad_s
+    a = np.array(acceleration_fraction) * s.limits.max_acceleration_rad_s2
+    stop = BrakingStop(streamer, s.home, v, a)
+    brake = InputParameter(6)
+    brake.control_interface = ControlInterface.Velocity
+    brake.current_position, brake.current_velocity, brake.current_acceleration = s.home, v, a
+    brake.target_velocity, brake.target_acceleration = np.zeros(6), np.zeros(6)
+    brake.max_velocity, brake.max_acceleration = s.limits.max_velocity_rad_s, s.limits.max_acceleration_rad_s2
+    brake.max_jerk = s.limits.max_jerk_rad_s3
+    trajectory = Trajectory(6)
+    assert Ruckig(6).calculate(brake, trajectory) in (Result.Working, Result.Finished)
+    assert stop.duration_bound_s >= trajectory.duration, (stop.duration_bound_s, trajectory.duration)
+    times = np.linspace(0.0, trajectory.duration, 200)
+    travelled = np.max([np.abs(np.asarray(trajectory.at_time(t)[0]) - s.home) for t in times], axis=0)
+    assert np.all(travelled <= stop.quick_travel + TOLERANCE), (travelled, stop.quick_travel)
+
+
 PROPERTIES = {
     "checker passes only safe commands": (
         checker_passes_only_safe_commands,
@@ -205,6 +229,9 @@ PROPERTIES = {
         braking_margin_keeps_the_arm_inside,
         (st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.05, 0.45),
          st.lists(st.floats(0.02, 0.15), min_size=3, max_size=3))),
+    "quick stop bound holds": (
+        quick_stop_bound_holds,
+        (st.lists(st.floats(-1, 1), min_size=6, max_size=6), st.lists(st.floats(-1, 1), min_size=6, max_size=6))),
 }  # fmt: skip
 SCALES = st.sampled_from([1.0, 0.5, 0.25])
 

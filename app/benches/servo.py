@@ -8,6 +8,12 @@ of the CPU) with a load beside it in the main process:
   time is reported, so an isolated servo loop that starves inference shows up);
 - ``full``: the same, plus the two synthetic cameras at 30 fps and the Rerun recorder writing.
 
+Each run with inference beside it also measures, in the same invocation, ``chunk_ms_isolated``: the
+same sampler's mean chunk time under the same main-process load (the cameras at the run's rate and,
+under ``full``, the recorder writing their frames) with no controller process and no mock, so that a
+servo stack taking inference's CPU shows up against inference alone, not only against the thread
+mode. The mock's CPU share is reported beside the controller's.
+
 The servo loop runs either as a thread of the main process (``thread``, the baseline) or in the
 controller process, with and without real-time scheduling. The mock itself runs at SCHED_FIFO 90
 where granted (a real controller has its own real-time CPU), and stamps each ServoJ with the
@@ -33,9 +39,11 @@ from app.benches.sleeping_engine import SleepingStandIn
 from app.config import Config
 from app.control.kinematics import Nova2Kinematics
 from app.control.motion import MotionController
-from app.runtime.session import synthetic_observation
+from app.logging.recorder import EpisodeRecorder
+from app.runtime.session import SimWorld, synthetic_observation
 from app.servo.controller_process import JOINT_LOG_EVERY, connect_and_enable
 from app.servo.loop import OVERRUN_PERIODS, ServoLoop
+from drivers.cameras.stream import CameraStream, open_camera
 from drivers.dobot.arm import NovaArm
 
 LOADS = ("idle", "inference", "full")
@@ -153,30 +161,62 @@ def period_figures(arrivals_ns, period_s: float) -> dict:
     }
 
 
+def isolated_chunk_ms(cfg: Config, loaded, load: str, seconds: float, runs_dir: Path) -> float:
+    """The sampler's mean chunk time under the run's main-process load alone: its cameras (rendering the arm at
+    home) and, under ``full``, the recorder logging their frames; no controller process, no mock."""
+    run_cfg = _run_cfg(cfg, load, True)
+    home = np.asarray(run_cfg.robot.home_joints_rad, dtype=float)
+    kinematics = Nova2Kinematics(run_cfg.robot.tool_offset, run_cfg.robot.joint_limits_rad)
+    factory = SimWorld.camera_factory(lambda: home, kinematics)
+    cameras: dict[str, CameraStream] = {}
+    recorder = sampler = None
+    try:
+        for c in run_cfg.cameras:
+            camera = open_camera(c.name, c.source, c.width, c.height, c.fps, factory)
+            cameras[c.name] = CameraStream(c.name, camera, run_cfg.safety.camera_stale_s).start()
+        if run_cfg.logging.rerun:
+            recorder = EpisodeRecorder(runs_dir / f"isolated-{load}.rrd", "isolated", list(cameras),
+                                       time.monotonic_ns(), kinematics=kinematics)  # fmt: skip
+            recorder.sample(cameras, None, run_cfg.logging.camera_rate_hz)
+        sampler = BackToBackSampler(run_cfg, loaded).start()
+        time.sleep(seconds)
+    finally:
+        chunk_ms = sampler.stop() if sampler is not None else float("nan")
+        if recorder is not None:
+            recorder.close()
+        for camera in cameras.values():
+            camera.stop()
+    return chunk_ms
+
+
 def run_one(cfg: Config, loaded, servo: str, load: str, realtime: bool, seconds: float, runs_dir: Path) -> dict:
     run_cfg = _run_cfg(cfg, load, realtime)
     sampler = None
     arm = InProcessArm if servo == "thread" else None
     with mock_episodes(run_cfg, runs_dir, stand_in=SleepingStandIn(), arm=arm,
                        mock_realtime_priority=MOCK_REALTIME_PRIORITY) as episodes:  # fmt: skip
+        mock = episodes.world.mock
         try:
             if load != "idle":
                 sampler = BackToBackSampler(episodes.cfg, loaded).start()
-            started_ns = time.monotonic_ns()
+            started_ns, mock_cpu0 = time.monotonic_ns(), mock.call("process_cpu_s")
             result = episodes.run(seconds)
+            mock_cpu_s, wall_s = mock.call("process_cpu_s") - mock_cpu0, (time.monotonic_ns() - started_ns) / 1e9
         finally:
             chunk_ms = sampler.stop() if sampler is not None else None
             episodes.close()
-        servoj = episodes.world.mock.call("arrivals", "servoj", started_ns)
-        alarms = episodes.world.mock.call("alarms")
+        servoj = mock.call("arrivals", "servoj", started_ns)
+        alarms = mock.call("alarms")
     # streaming until the time limit (the controlled stop's ticks are braking, not the timing measured)
     steady = [t for t in servoj if servoj[0] + SETTLE_S * 1e9 <= t <= started_ns + seconds * 1e9] if servoj else []
     granted = servo == "process" and result.controller["realtime_granted"]
     row = {"servo": servo, "load": load, "realtime": bool(granted), "scheduling": result.controller["realtime"],
            "period_target_ms": run_cfg.robot.servo_period_s * 1e3}  # fmt: skip
     row.update(period_figures(steady, run_cfg.robot.servo_period_s))
-    row.update(cpu_percent=result.controller["cpu_percent"], chunk_ms=chunk_ms, stop_reason=result.stop_reason,
-               overspeed_alarms=len(alarms))  # fmt: skip
+    row.update(cpu_percent=result.controller["cpu_percent"], mock_cpu_percent=round(100.0 * mock_cpu_s / wall_s, 2),
+               chunk_ms=chunk_ms, stop_reason=result.stop_reason, overspeed_alarms=len(alarms))  # fmt: skip
+    if chunk_ms is not None:
+        row["chunk_ms_isolated"] = isolated_chunk_ms(cfg, loaded, load, seconds, runs_dir)
     return row
 
 
@@ -215,6 +255,13 @@ def target_lines(rows: list[dict]) -> list[str]:
     lines = [f"full, process, real-time: p99 error {process['p99_err_ms']:.3f} ms <= 0.3 ms: "
              f"{'met' if process['p99_err_ms'] <= 0.3 else 'NOT met'}; overruns {process['overruns']} == 0: "
              f"{'met' if process['overruns'] == 0 else 'NOT met'}"]  # fmt: skip
+    isolated = process.get("chunk_ms_isolated")
+    if isolated and process["chunk_ms"]:
+        change = process["chunk_ms"] / isolated - 1.0
+        lines.append(f"chunk time process vs inference alone {100 * change:+.1f}% (within 10%): "
+                     f"{'met' if abs(change) <= 0.10 else 'NOT met'}")  # fmt: skip
+    cpu = process["cpu_percent"]
+    lines.append(f"controller CPU {cpu:.1f}% of a core <= 12%: {'met' if cpu <= 12.0 else 'NOT met'}")
     if thread is not None:
         ratio = thread["p99_err_ms"] / process["p99_err_ms"] if process["p99_err_ms"] > 0 else float("inf")
         lines.append(f"p99 error thread / process {ratio:.2f}x >= 2x: {'met' if ratio >= 2 else 'NOT met'}")
@@ -232,12 +279,17 @@ def main_servo_bench(args, cfg: Config) -> int:
         return 0
     print(f"bench servo: {args.seconds:.0f} s per run on the mock; figures from the mock's ServoJ arrival times")
     print(f"{'load':<10}{'servo':<9}{'rt':<4}{'p50 err':>9}{'p99 err':>9}{'max err':>9}{'overruns':>9}"
-          f"{'cpu %':>7}{'chunk ms':>10}")  # fmt: skip
+          f"{'cpu %':>7}{'mock %':>8}{'chunk ms':>10}{'alone ms':>10}")  # fmt: skip
     for r in result["runs"]:
         chunk = f"{r['chunk_ms']:.1f}" if r["chunk_ms"] is not None else "-"
+        alone = f"{r['chunk_ms_isolated']:.1f}" if "chunk_ms_isolated" in r else "-"
         print(f"{r['load']:<10}{r['servo']:<9}{'yes' if r['realtime'] else 'no':<4}{r['p50_err_ms']:>9.3f}"
               f"{r['p99_err_ms']:>9.3f}{r['max_err_ms']:>9.3f}{r['overruns']:>9}{r['cpu_percent']:>7.1f}"
-              f"{chunk:>10}")  # fmt: skip
+              f"{r['mock_cpu_percent']:>8.1f}{chunk:>10}{alone:>10}")  # fmt: skip
+    print(
+        "cpu %: the controller (process or loop thread) as a share of one core; mock %: the mock's process; "
+        "alone ms: the same sampler with the same main-process load but no controller and no mock"
+    )
     for line in target_lines(result["runs"]):
         print(line)
     return 0

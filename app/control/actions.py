@@ -34,6 +34,10 @@ class ActionConverter:
         self._chunk_pose: pin.SE3 | None = None
         self._previous_pose: pin.SE3 | None = None
         self._seed: np.ndarray | None = None
+        # Each pose action is solved once: the look at the following action (commit=False) is kept, with the
+        # state it was solved from, and taken when that action becomes due from the same state.
+        self._state_id = 0  # changes with every start_chunk and commit: what a kept solution was solved from
+        self._kept: tuple[int, bytes, pin.SE3, np.ndarray] | None = None
 
     def start_chunk(self, q_reference: np.ndarray) -> None:
         """Set the chunk-start reference joint configuration (measured or last commanded)."""
@@ -41,6 +45,7 @@ class ActionConverter:
         self._chunk_pose = self.kinematics.fk(self._chunk_q)
         self._previous_pose = self._chunk_pose
         self._seed = self._chunk_q
+        self._state_id += 1
 
     def _delta(self, action: np.ndarray) -> pin.SE3:
         t = action[list(self.layout.translation)]
@@ -95,12 +100,20 @@ class ActionConverter:
         elif rep == "joint_absolute":
             q = action[list(self.layout.joints)].copy()
         else:
-            pose = self.target_pose(action)
-            q = self.kinematics.ik(pose, self._seed)
+            key = action.tobytes()
+            kept = self._kept
+            if kept is not None and kept[0] == self._state_id and kept[1] == key:
+                pose, q = kept[2], kept[3].copy()
+            else:
+                pose = self.target_pose(action)
+                q = self.kinematics.ik(pose, self._seed)
+                if not commit:
+                    self._kept = (self._state_id, key, pose, q.copy())
             if commit:
                 self._previous_pose = pose
         if commit:
             self._seed = q
+            self._state_id += 1
         return JointTarget(q=q, gripper=gripper)
 
 

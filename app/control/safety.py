@@ -72,13 +72,15 @@ class SafetyChecker:
         self.period_s = period_s
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (command, tool position): one fk per cycle
         self._points: tuple | None = None  # (command, tool, links) of the last command checked
+        self._allowed_step = limits.max_velocity_rad_s * period_s * STEP_TOLERANCE
+        self._floor_z = limits.table_z_m + limits.link_clearance_m
 
     def check(self, q_cmd: np.ndarray, q_prev: np.ndarray | None, braking: bool = False) -> None:
         """Raise SafetyViolation unless ``q_cmd`` may be sent after ``q_prev``; ``braking``: the command is part
         of a stop, for which the tool-speed limit is not enforced (every other check is)."""
         lim = self.limits
         q = np.asarray(q_cmd, dtype=float)
-        if q.shape != (6,) or not np.all(np.isfinite(q)):
+        if q.shape != (6,) or not np.isfinite(q).all():
             raise SafetyViolation(f"command is not 6 finite joint values: {q}")
         out = (q < lim.lower_rad) | (q > lim.upper_rad)
         if out.any():
@@ -87,22 +89,23 @@ class SafetyChecker:
                 f"joint{j + 1} command {q[j]:.4f} rad outside [{lim.lower_rad[j]:.4f}, {lim.upper_rad[j]:.4f}]"
             )
         position, links = self.kinematics.points(q)
-        self._points = (q.copy(), position, links)
+        kept = q.copy()
+        self._points = (kept, position, links)
         reason = self._place_violation(position, links)
         if reason:
             raise SafetyViolation(reason)
-        last, self._last = self._last, (q.copy(), position)
+        last, self._last = self._last, (kept, position)
         if q_prev is None:
             return
         step = np.abs(q - q_prev)
-        allowed = lim.max_velocity_rad_s * self.period_s * STEP_TOLERANCE
-        if np.any(step > allowed):
+        allowed = self._allowed_step
+        if (step > allowed).any():
             j = int(np.argmax(step / allowed))
             raise SafetyViolation(
                 f"joint{j + 1} step {step[j]:.5f} rad in one {self.period_s * 1e3:.1f} ms cycle exceeds "
                 f"{allowed[j]:.5f} rad (velocity limit)"
             )
-        prev_position = last[1] if last is not None and np.array_equal(last[0], q_prev) else None
+        prev_position = last[1] if last is not None and (last[0] == q_prev).all() else None
         if prev_position is None:
             prev_position = self.kinematics.fk(q_prev).translation
         speed = np.linalg.norm(position - prev_position) / self.period_s
@@ -111,9 +114,9 @@ class SafetyChecker:
 
     def _place_violation(self, position: np.ndarray, links: np.ndarray) -> str | None:
         lim = self.limits
-        if np.any(position < lim.workspace_min_m) or np.any(position > lim.workspace_max_m):
+        if (position < lim.workspace_min_m).any() or (position > lim.workspace_max_m).any():
             return f"tool position {np.round(position, 4).tolist()} m outside the workspace box"
-        floor = lim.table_z_m + lim.link_clearance_m
+        floor = self._floor_z
         low = links[:, 2] < floor
         if low.any():
             name = list(LINK_POINTS)[int(np.argmax(low))]
@@ -123,20 +126,22 @@ class SafetyChecker:
 
     def stopping_violation(self, q_now: np.ndarray, braking) -> str | None:
         """What would leave the box or come down to the table if braking started at ``q_now`` (``braking``:
-        the streamer's :meth:`~app.control.streamer.ServoStreamer.braking`), or None. No point of the arm moves
-        further while stopping than the sum over joints of travel times reach, so the path is sampled only
-        when that bound exceeds the clearance left."""
+        the streamer's :class:`~app.control.streamer.BrakingStop`, None at rest), or None. No point of the arm
+        moves further while stopping than the sum over joints of travel times reach, so the path is sampled
+        only when that bound exceeds the clearance left: first with the bound that needs no trajectory, then
+        with Ruckig's own stop duration."""
         if braking is None:
             return None
-        travel, path = braking
         cached = self._points
         if cached is not None and np.array_equal(cached[0], q_now):
             tool, links = cached[1:]
         else:
             tool, links = self.kinematics.points(q_now)
-        if float(self.kinematics.reach_m @ travel) < self._clearance(tool, links):
+        clearance = self._clearance(tool, links)
+        reach = self.kinematics.reach_m
+        if float(reach @ braking.quick_travel) < clearance or float(reach @ braking.travel()) < clearance:
             return None
-        for q in path():
+        for q in braking.path():
             reason = self._place_violation(*self.kinematics.points(q))
             if reason:
                 return f"braking from here: {reason}"

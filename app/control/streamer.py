@@ -14,8 +14,6 @@ checked before it is followed.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
 
@@ -32,6 +30,9 @@ BRAKING_SAMPLE_STEPS = 2
 # whole T_act, where a late re-plan would reshape only what is left of this one.
 KEEP_RELATIVE = 0.02
 KEEP_ABS_RAD_S = 1e-4
+# BrakingStop.quick_travel's duration bound meets Ruckig's own where the longest stop is the simple one: this
+# slack keeps it a bound through rounding.
+QUICK_BOUND_SLACK = 1.0 + 1e-9
 
 
 class ServoStreamer:
@@ -52,11 +53,20 @@ class ServoStreamer:
         self.action_period_s = action_period_s
         self._otg = Ruckig(DOFS, servo_period_s)
         self._brake_otg = Ruckig(DOFS)  # offline: the braking trajectory of the braking margin
+        self._brake_inp, self._brake_trajectory = InputParameter(DOFS), Trajectory(DOFS)  # reused each tick
+        self._brake_inp.control_interface = ControlInterface.Velocity
+        self._brake_inp.target_velocity, self._brake_inp.target_acceleration = np.zeros(DOFS), np.zeros(DOFS)
         self._inp = InputParameter(DOFS)
         self._out = OutputParameter(DOFS)
         self._inp.max_velocity = self.max_velocity
         self._inp.max_acceleration = np.asarray(max_acceleration, dtype=float)
         self._inp.max_jerk = np.asarray(max_jerk, dtype=float)
+        jerk, acceleration = np.asarray(max_jerk, dtype=float), np.asarray(max_acceleration, dtype=float)
+        self._inverse_jerk, self._half_inverse_jerk = 1.0 / jerk, 0.5 / jerk  # the braking margin's quick bound
+        self._inverse_acceleration, self._ramp_s = 1.0 / acceleration, acceleration / jerk
+        brake = self._brake_inp
+        brake.max_velocity, brake.max_acceleration = self._inp.max_velocity, self._inp.max_acceleration
+        brake.max_jerk = self._inp.max_jerk
         self.rejected_targets = 0
         self._holding = True
         self._target: np.ndarray | None = None  # the current segment's target
@@ -297,32 +307,61 @@ class ServoStreamer:
         inp.current_position, inp.current_velocity, inp.current_acceleration, self._segment_steps = state
         self._hold()
 
-    def braking(self) -> tuple[np.ndarray, Callable[[], np.ndarray]] | None:
-        """The stop that would start from the current state, within the stream's limits: (a bound on each
-        joint's travel while stopping, a function sampling its positions every ``BRAKING_SAMPLE_STEPS`` servo
-        periods, the last where the arm comes to rest); None when already at rest."""
+    def braking(self) -> BrakingStop | None:
+        """The stop that would start from the current state, within the stream's limits (None when already at
+        rest). Valid until the next call: it reuses one Ruckig input and trajectory."""
         inp = self._inp
-        if np.all(np.abs(inp.current_velocity) < 1e-9) and np.all(np.abs(inp.current_acceleration) < 1e-9):
+        velocity, acceleration = np.asarray(inp.current_velocity), np.asarray(inp.current_acceleration)
+        if np.all(np.abs(velocity) < 1e-9) and np.all(np.abs(acceleration) < 1e-9):
             return None
-        brake = InputParameter(DOFS)
-        brake.control_interface = ControlInterface.Velocity
-        brake.current_position, brake.current_velocity = inp.current_position, inp.current_velocity
-        brake.current_acceleration = inp.current_acceleration
-        brake.target_velocity, brake.target_acceleration = np.zeros(DOFS), np.zeros(DOFS)
-        brake.max_velocity, brake.max_acceleration = inp.max_velocity, inp.max_acceleration
-        brake.max_jerk = inp.max_jerk
-        trajectory = Trajectory(DOFS)
-        if self._brake_otg.calculate(brake, trajectory) not in (Result.Working, Result.Finished):
-            raise SafetyViolation("no braking trajectory from the current state")
-        # No joint is faster during the stop than its speed now plus what its acceleration still adds before the
-        # jerk limit takes it to zero, so that speed for the stop's duration bounds its travel. (Ruckig's
-        # position_extrema is not used: it reports 0 as an extremum of some braking profiles.)
-        v, a = np.abs(np.asarray(inp.current_velocity)), np.abs(np.asarray(inp.current_acceleration))
-        travel = (v + a**2 / (2.0 * np.asarray(inp.max_jerk))) * trajectory.duration
-        step = BRAKING_SAMPLE_STEPS * self.servo_period_s
+        return BrakingStop(self, np.asarray(inp.current_position), velocity, acceleration)
 
-        def path() -> np.ndarray:
-            times = [*np.arange(step, trajectory.duration, step), trajectory.duration]
-            return np.array([trajectory.at_time(t)[0] for t in times])
 
-        return travel, path
+class BrakingStop:
+    """The stop from one streaming state (Ruckig's velocity interface to rest within the stream's limits, as
+    :meth:`ServoStreamer.hold` would run it): bounds on each joint's travel while stopping, and its path.
+
+    No joint is faster during the stop than its speed now plus what its acceleration still adds before the
+    jerk limit takes it to zero, so that speed for the stop's duration bounds its travel. (Ruckig's
+    position_extrema is not used: it reports 0 as an extremum of some braking profiles.) :attr:`quick_travel`
+    takes the duration from a stop that is always possible (first the acceleration to zero, then the jerk-
+    limited deceleration of each joint on its own): never shorter than Ruckig's, which is the fastest such
+    stop, and computed without Ruckig. :meth:`travel` and :meth:`path` ask Ruckig for the stop itself."""
+
+    def __init__(self, streamer: ServoStreamer, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray):
+        self._streamer = streamer
+        self._position, self._velocity, self._acceleration = position, velocity, acceleration
+        speed, a = np.abs(velocity), np.abs(acceleration)
+        self._peak_speed = speed + a * a * streamer._half_inverse_jerk
+        # The always-possible stop: the acceleration ramps to zero (|a|/J), then from at most the peak speed v a
+        # jerk-limited deceleration takes v/A + A/J (2 sqrt(v/J) when v <= A^2/J, never more than v/A + A/J).
+        per_joint = a * streamer._inverse_jerk + self._peak_speed * streamer._inverse_acceleration
+        self.duration_bound_s = float((per_joint + streamer._ramp_s).max()) * QUICK_BOUND_SLACK
+        self.quick_travel = self._peak_speed * self.duration_bound_s
+        self._trajectory: Trajectory | None = None
+
+    def _computed(self) -> Trajectory:
+        if self._trajectory is None:
+            s = self._streamer
+            brake, trajectory = s._brake_inp, s._brake_trajectory
+            brake.current_position, brake.current_velocity = self._position, self._velocity
+            brake.current_acceleration = self._acceleration
+            if s._brake_otg.calculate(brake, trajectory) not in (Result.Working, Result.Finished):
+                raise SafetyViolation("no braking trajectory from the current state")
+            self._trajectory = trajectory
+        return self._trajectory
+
+    @property
+    def duration_s(self) -> float:
+        return self._computed().duration
+
+    def travel(self) -> np.ndarray:
+        """Each joint's travel bound over Ruckig's own stop duration (tighter than :attr:`quick_travel`)."""
+        return self._peak_speed * self._computed().duration
+
+    def path(self) -> np.ndarray:
+        """The stop's positions every ``BRAKING_SAMPLE_STEPS`` servo periods, the last where it comes to rest."""
+        trajectory = self._computed()
+        step = BRAKING_SAMPLE_STEPS * self._streamer.servo_period_s
+        times = [*np.arange(step, trajectory.duration, step), trajectory.duration]
+        return np.array([trajectory.at_time(t)[0] for t in times])

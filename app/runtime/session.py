@@ -168,8 +168,7 @@ class SimWorld:
 
     @staticmethod
     def synthetic_factory(arm, kinematics, calibration_board: bool = False):
-        from drivers.mock.cameras import SyntheticCamera, SyntheticCameraConfig
-
+        """Synthetic cameras that render the arm where its feedback says it is."""
         last = {"q": arm.state().q_rad}
 
         def joints():
@@ -178,6 +177,13 @@ class SimWorld:
             except (RuntimeError, ConnectionError):
                 pass  # the watchdogs report stale feedback; the camera keeps its last view
             return last["q"]
+
+        return SimWorld.camera_factory(joints, kinematics, calibration_board)
+
+    @staticmethod
+    def camera_factory(joints, kinematics, calibration_board: bool = False):
+        """Synthetic cameras that render the arm at ``joints()`` (an open_camera factory)."""
+        from drivers.mock.cameras import SyntheticCamera, SyntheticCameraConfig
 
         def make(name: str, width: int, height: int, fps: int):
             view = "wrist" if name == "wrist" else "front"

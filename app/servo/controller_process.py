@@ -162,7 +162,7 @@ class _ExecutedRing:
 
     def executed(self, now_ns: int, action, kind: str) -> None:
         count = int(self._ex["executed_count"])
-        x.write_executed(self._ex["executed"][count % x.EXECUTED_RING], self._executed[-1], action)
+        x.write_executed(self._ex["executed"], count % x.EXECUTED_RING, self._executed[-1], action)
         self._ex["executed_count"] = count + 1
 
 
@@ -203,10 +203,7 @@ class Controller:
                 problem = f"stale: {exc}"
         elif not self.connected:
             problem = "lost: the arm is not connected"
-        fields = {"problem": x.encode(problem)}
-        if state is not None:
-            fields.update(x.state_fields(state))
-        x.write_locked(self.ex["state"], fields)
+        x.write_state(self.ex["state"], state, problem)
 
     def stop_requested(self) -> tuple[str, bool] | None:
         if int(self.ex["stop_seq"]) == self._stop_base:

@@ -159,25 +159,34 @@ def _value(raw, kind: str):
     return np.array(raw, dtype=float)  # a copy: the record is shared memory or a copy that gets reused
 
 
-def state_fields(state: ArmState) -> dict:
-    """The state record's fields for ``state`` (for :func:`write_locked`)."""
-    return {field: getattr(state, attr) for attr, field, _, _ in STATE_FIELDS}
+def write_state(record, state: ArmState | None, problem: str = "") -> None:
+    """The state record behind its sequence counter: ``state`` (None: the last one stays) and ``problem``, in
+    one assignment of the whole record (it runs every servo tick)."""
+    seq = int(record["seq"]) + 1
+    record["seq"] = seq  # odd: being written
+    if state is None:
+        record["problem"] = encode(problem)
+    else:
+        record[()] = (seq, *(getattr(state, attr) for attr, _, _, _ in STATE_FIELDS), encode(problem))
+    record["seq"] = seq + 1
 
 
 def decode_state(record) -> ArmState:
     return ArmState(**{attr: _value(record[field], kind) for attr, field, kind, _ in STATE_FIELDS})
 
 
-def write_executed(entry, executed: ExecutedAction, action: np.ndarray) -> None:
-    """One executed-ring entry: the action as started and what the servo loop knew of it."""
-    for attr, field, _, _ in EXECUTED_FIELDS:
+def write_executed(ring, index: int, executed: ExecutedAction, action: np.ndarray) -> None:
+    """Entry ``index`` of the executed ring: the action as started and what the servo loop knew of it, in one
+    assignment (the fields in EXECUTED_FIELDS order, then the action)."""
+    values = []
+    for attr, _, _, _ in EXECUTED_FIELDS:
         value = getattr(executed, attr)
         if attr == "kind":
             value = KINDS[value]
         elif attr == "target_q" and value is None:
-            value = np.full(6, np.nan)
-        entry[field] = value
-    entry["action"] = action
+            value = (np.nan,) * 6
+        values.append(value)
+    ring[index] = (*values, action)
 
 
 def read_executed(entry) -> tuple[ExecutedAction, np.ndarray]:

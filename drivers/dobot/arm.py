@@ -19,6 +19,7 @@ from drivers.dobot.dashboard import DashboardClient
 from drivers.dobot.feedback import FeedbackClient
 
 STOP_DELIVERY_S = 3.0  # how long a Stop() is worth waiting and reconnecting for
+_RAD_PER_DEG = np.pi / 180.0
 
 
 class QueueLagError(RuntimeError):
@@ -52,17 +53,19 @@ class ArmState:
 
 
 def state_from_packet(record, received_ns: int) -> ArmState:
-    tool = np.asarray(record["ToolVectorActual"], dtype=float)
+    # One multiplication per field (the packet's float64 degrees become fresh radian arrays): this runs every tick.
+    tool = record["ToolVectorActual"]
     safety = int(record["SafetyState"])
+    mode = int(record["RobotMode"])
     return ArmState(
-        q_rad=np.radians(np.asarray(record["QActual"], dtype=float)),
-        qd_rad_s=np.radians(np.asarray(record["QDActual"], dtype=float)),
-        q_target_rad=np.radians(np.asarray(record["QTarget"], dtype=float)),
-        tool_position_m=tool[:3] / 1000.0,
-        tool_rpy_rad=np.radians(tool[3:]),
-        mode=int(record["RobotMode"]),
-        error=bool(record["ErrorStatus"]) or int(record["RobotMode"]) in (p.MODE_ERROR, p.MODE_COLLISION),
-        collision=bool(record["CollisionState"]) or int(record["RobotMode"]) == p.MODE_COLLISION,
+        q_rad=record["QActual"] * _RAD_PER_DEG,
+        qd_rad_s=record["QDActual"] * _RAD_PER_DEG,
+        q_target_rad=record["QTarget"] * _RAD_PER_DEG,
+        tool_position_m=tool[:3] * 1e-3,
+        tool_rpy_rad=tool[3:] * _RAD_PER_DEG,
+        mode=mode,
+        error=bool(record["ErrorStatus"]) or mode in (p.MODE_ERROR, p.MODE_COLLISION),
+        collision=bool(record["CollisionState"]) or mode == p.MODE_COLLISION,
         estop=not (safety >> p.SAFETY_ESTOP_BIT) & 1,  # active-low
         enabled=bool(record["EnableStatus"]),
         protective_stop=not (safety >> p.SAFETY_PROTECTIVE_STOP_BIT) & 1,

@@ -298,6 +298,11 @@ class MockController:
         """Every queued motion command is answered -1."""
         self._queue_full = full
 
+    @staticmethod
+    def process_cpu_s() -> float:
+        """CPU seconds of the process the mock runs in (the benches set the mock's share beside the app's)."""
+        return time.process_time()
+
     def set_queue_lag(self, lagging: bool = True) -> None:
         """The queue stops advancing (CurrentCommandId falls behind)."""
         self._queue_lag = lagging

@@ -58,3 +58,35 @@ def test_joint_and_absolute_representations():
     target = kin.fk(Q0 + 0.05)
     action = np.concatenate([target.translation, pin.log3(target.rotation), [0.0]])
     assert np.allclose(kin.fk(ee_abs.convert(action).q).homogeneous, target.homogeneous, atol=1e-4)
+
+
+class CountingKinematics(Nova2Kinematics):
+    def __init__(self):
+        super().__init__()
+        self.ik_calls = 0
+
+    def ik(self, *args, **kwargs):
+        self.ik_calls += 1
+        return super().ik(*args, **kwargs)
+
+
+def test_each_pose_action_is_solved_once_and_the_kept_solution_is_what_solving_again_gives():
+    """push_action converts the due action and looks at the following one: the look is kept and taken when that
+    action becomes due from the same state, for chunk-relative and incremental actions alike."""
+    path = [np.array([0.01 * np.sin(i), 0.005 * np.cos(i), 0.0, 0.0, 0.0, 0.02 * np.sin(i), 0.5]) for i in range(11)]
+    for representation in ("ee_chunk_relative", "ee_incremental"):
+        kin, fresh = CountingKinematics(), Nova2Kinematics()
+        kept = ActionConverter(representation, EE, "base", kin)
+        solved_each_time = ActionConverter(representation, EE, "base", fresh)
+        for conv in (kept, solved_each_time):
+            conv.start_chunk(Q0)
+        for i, action in enumerate(path[:-1]):
+            target = kept.convert(action).q
+            kept.convert(path[i + 1], commit=False)
+            expected = solved_each_time.convert(action).q
+            assert np.array_equal(target, expected), representation
+        assert kin.ik_calls == len(path), f"{representation}: {kin.ik_calls} IK solutions for {len(path)} actions"
+        kept.start_chunk(Q0 + 0.01)  # a new reference: what was kept no longer applies
+        before = kin.ik_calls
+        kept.convert(path[-1])
+        assert kin.ik_calls == before + 1

@@ -14,7 +14,8 @@ from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
 @pytest.mark.parametrize(("name", "examples"), [("checker passes only safe commands", 300),
                                                 ("streamer holds its limits", 60),
                                                 ("hand-over holds the limits", 60),
-                                                ("braking margin keeps the arm inside", 15)])  # fmt: skip
+                                                ("braking margin keeps the arm inside", 15),
+                                                ("quick stop bound holds", 300)])  # fmt: skip
 def test_safety_property(name, examples):
     hypothesis_test(name, examples)()
 
