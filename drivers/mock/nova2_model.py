@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 
 import numpy as np
 
@@ -117,6 +118,7 @@ def hand_path(q0, translation_m, rotation_rad: float, tool_offset_m, limits, way
             q = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-9 * np.eye(6), err)
             q = np.clip(q, limits[:, 0], limits[:, 1])
         path.append(q.copy())
+        time.sleep(0)  # let the mock's physics and feedback thread in: planning takes ~0.1 s of pure Python
     return s_grid, np.array(path)
 
 

@@ -8,8 +8,10 @@ import pytest
 
 from app.config import CONFIG_DIR, load_config
 from drivers.dobot import protocol as p
+from drivers.dobot.dashboard import DashboardClient
 from drivers.dobot.feedback import FeedbackClient
-from drivers.mock.controller import HandScript, MockController, MockSettings
+from drivers.mock.controller import DEMONSTRATOR, HandScript, MockController, MockSettings
+from drivers.mock.process import MockProcess
 from tests.drivers.test_driver_mock import wait_until
 
 HOME = np.array([0.0, 0.0, -np.pi / 2, 0.0, np.pi / 2, 0.0])
@@ -63,3 +65,27 @@ def test_script_hand_at_run_time_and_its_keys_are_checked():
         assert np.allclose(mock.snapshot()["q"], HOME)  # nobody touches the arm
         mock.script_hand({"translation_m": (0.0, 0.0, -0.05), "rotation_rad": 0.0, "duration_s": 0.5, "delay_s": 0.0})
         assert wait_until(lambda: tool(mock.snapshot()["q"]).translation[2] < tool(HOME).translation[2] - 0.0499)
+
+
+def test_the_feedback_keeps_its_period_while_the_hand_plans_its_path():
+    """Planning the hand's path (about 0.1 s of Python in the mock's process) at StartDrag held the feedback
+    thread back for 100-250 ms: the drag teleoperator's 0.2 s staleness check ended `record --mock` runs."""
+    with MockProcess(MockSettings(initial_joints_rad=tuple(HOME))) as mock:  # as `record --mock` runs it
+        mock.call("script_hand", DEMONSTRATOR)
+        client = FeedbackClient("127.0.0.1", mock.feedback_port, stale_after_s=0.3).start()
+        dashboard = DashboardClient("127.0.0.1", mock.dashboard_port, 1.0, 1.0)
+        try:
+            dashboard.connect()
+            client.wait_for_packet(1.0)
+            dashboard.request("EnableRobot()")
+            time.sleep(0.2)
+            dashboard.request("StartDrag()")
+            arrivals = []
+            while len(arrivals) < 40:  # 0.3 s: the planning and the first moves of the hand
+                client.wait_for_packet(1.0)
+                arrivals.append(time.monotonic())
+            longest = float(np.diff(arrivals).max())
+            assert longest < 0.06, f"no feedback for {longest * 1e3:.0f} ms while the hand planned (period 8 ms)"
+        finally:
+            dashboard.close()
+            client.stop()
