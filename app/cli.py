@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
             )
     control = bench_sub.add_parser(
         "control",
-        help="IK, Ruckig update and a full control tick (action -> IK -> limits -> Ruckig -> command): median, p99",
+        help="the servo loop's own tick on the mock: CPU and wall time (median, p99), and its parts alone",
     )
     _add_config_args(control)
     control.add_argument("--ticks", type=bounded(int, 1, 10**7), default=5000, help="servo ticks timed (default 5000)")

@@ -68,21 +68,13 @@ class ActionConverter:
             return self._delta(action)
         return None
 
-    def tool_targets(self, actions: np.ndarray, q_reference: np.ndarray) -> np.ndarray:
-        """Where the actions of a chunk, in order from its first, put the tool (base frame, [n, 3]), from the
-        chunk reference ``q_reference``: without IK for pose actions, by FK for joint actions. Nothing of this
-        converter's own state changes."""
+    def tool_path(self, q_reference: np.ndarray) -> ToolPath:
+        """Where a chunk's actions put the tool (base frame), from the chunk reference ``q_reference``, as they
+        are released (see :class:`ToolPath`): without IK for pose actions, by FK for joint actions. Nothing of
+        this converter's own state changes."""
         scratch = ActionConverter(self.representation, self.layout, self.frame, self.kinematics)
         scratch.start_chunk(q_reference)
-        out = []
-        for action in np.asarray(actions, dtype=float):
-            pose = scratch.target_pose(action)
-            if pose is None:  # joint actions
-                out.append(self.kinematics.fk(scratch.convert(action).q).translation)
-            else:
-                scratch._previous_pose = pose  # incremental actions build on the previous target
-                out.append(pose.translation)
-        return np.array(out).reshape(-1, 3)
+        return ToolPath(scratch)
 
     def convert(self, action: np.ndarray, commit: bool = True) -> JointTarget:
         """One action of the current chunk, in order, to a joint target (raises IKError if unreachable).
@@ -115,6 +107,25 @@ class ActionConverter:
             self._seed = q
             self._state_id += 1
         return JointTarget(q=q, gripper=gripper)
+
+
+class ToolPath:
+    """A chunk's tool targets, each action composed once: :meth:`extend` takes the actions released since the last
+    call (in order) and gives where they put the tool (incremental actions build on the previous target)."""
+
+    def __init__(self, scratch: ActionConverter):
+        self._scratch = scratch
+
+    def extend(self, actions: np.ndarray) -> np.ndarray:
+        scratch, out = self._scratch, []
+        for action in np.asarray(actions, dtype=float):
+            pose = scratch.target_pose(action)
+            if pose is None:  # joint actions
+                out.append(scratch.kinematics.fk(scratch.convert(action).q).translation)
+            else:
+                scratch._previous_pose = pose
+                out.append(pose.translation)
+        return np.array(out).reshape(-1, 3)
 
 
 def absolute_action(layout: ActionLayout, action_dim: int, kinematics: Nova2Kinematics, q, gripper: float):

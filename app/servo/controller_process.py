@@ -139,19 +139,6 @@ class SharedChunk:
         return self._cached
 
 
-class _SharedGripper:
-    """The gripper as the servo loop sees it in the controller: targets go to the main process's gripper."""
-
-    error = None  # gripper faults are watched in the main process, which requests the stop
-
-    def __init__(self, ex: x.Exchange):
-        self._ex = ex
-
-    def set_target(self, fraction_open: float) -> None:
-        self._ex["gripper_target"] = fraction_open
-        self._ex["gripper_seq"] += 1
-
-
 class _ExecutedRing:
     """The servo loop's recorder in the controller: each started action goes to the executed ring."""
 
@@ -340,7 +327,8 @@ class Controller:
         ex = self.ex
         offer_seen = self._offer_base
         motion = MotionController(self.cfg, self.kinematics)
-        loop = ServoLoop(self.cfg, self.arm, motion, _SharedGripper(ex))
+        # No gripper here: the main process commands it from the executed ring, where each started action is.
+        loop = ServoLoop(self.cfg, self.arm, motion)
         loop.recorder = _ExecutedRing(ex, loop.executed)
         cpu0, wall0 = time.process_time(), time.monotonic()
 
@@ -690,7 +678,8 @@ class ServoSession:
         self._offers = 0
         self._drain_lock = threading.Lock()
         self._executed_read = self._ticks_read = 0
-        self._gripper_seen = int(self.ex["gripper_seq"])
+        layout = cfg.policy.features.action_layout
+        self._gripper_dim = layout.gripper[0] if layout.gripper else None
         self._stop_sent = False
 
     @property
@@ -779,12 +768,15 @@ class ServoSession:
             ex = self.ex
             finished = bool(ex["finished"]) and int(ex["session"]) == self.number
             count = int(ex["executed_count"])
+            action = None
             for i in range(self._executed_read, count):
                 executed, action = x.read_executed(ex["executed"][i % x.EXECUTED_RING])
                 self.executed.append(executed)
                 if self.recorder is not None:
                     self.recorder.executed(executed.start_ns, action, executed.kind)
             self._executed_read = max(self._executed_read, count)
+            if self.gripper is not None and action is not None and self._gripper_dim is not None:
+                self.gripper.set_target(float(action[self._gripper_dim]))  # the newest action started
             ticks = int(ex["tick_count"])
             for i in range(max(self._ticks_read, ticks - x.TICK_RING), ticks):
                 t = ex["ticks"][i % x.TICK_RING]
@@ -793,12 +785,8 @@ class ServoSession:
                 if self.recorder is not None and i % JOINT_LOG_EVERY == 0:
                     self.recorder.joints(int(t["tick_ns"]), np.array(t["q_measured"]), np.array(t["q_command"]))
             self._ticks_read = max(self._ticks_read, ticks)
-            if self.gripper is not None:
-                if int(ex["gripper_seq"]) != self._gripper_seen:
-                    self._gripper_seen = int(ex["gripper_seq"])
-                    self.gripper.set_target(float(ex["gripper_target"]))
-                if self.gripper.error:
-                    self.request_stop(self.gripper.error, fault=True)
+            if self.gripper is not None and self.gripper.error:
+                self.request_stop(self.gripper.error, fault=True)
             if self.recorder is not None and self.recorder.error:
                 self.request_stop(f"disk: {self.recorder.error}", fault=True)
             if finished and not self.finished.is_set():

@@ -6,7 +6,8 @@ Nothing is pickled per tick. The block is one numpy structured record (:func:`ex
   times, the chunk-start reference), the offer of the next chunk, the stop request;
 - written by the controller: the measured arm state, its heartbeat, the executed-action ring
   (one record per action started), the tick ring (every servo tick: its time, the measured and the
-  commanded joints), the servo session's progress, the gripper target, and how the session ended.
+  commanded joints), the servo session's progress, and how the session ended. The main process
+  commands the gripper from the executed ring, where each started action is.
 
 Each field has one writer. Multi-field values that a reader must see whole (a chunk slot, the
 arm state) sit behind a sequence lock: the writer makes the counter odd, writes, makes it even;
@@ -76,7 +77,6 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("executed_count", "<u8"), ("executed", executed, (EXECUTED_RING,)),
         ("tick_count", "<u8"), ("ticks", tick, (TICK_RING,)),
         ("last_command", "<f8", (6,)), ("has_last_command", "u1"),
-        ("gripper_seq", "<u8"), ("gripper_target", "<f8"),
         ("overruns", "<i8"), ("longest_overrun_run", "<i4"),
         ("realtime", TEXT), ("cpu_s", "<f8"), ("wall_s", "<f8"), ("stop_started_ns", "<i8"),
     ])  # fmt: skip

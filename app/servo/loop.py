@@ -82,6 +82,7 @@ class ActiveChunk:
     index: int  # next action to execute
     end: int  # one past the last action to execute
     checked: int = 0  # actions whose targets were checked against the workspace box
+    tool_path: object = None  # ToolPath of the checked actions (composed once each)
 
 
 class ServoLoop:
@@ -190,14 +191,15 @@ class ServoLoop:
             upto = min(len(actions), chunk.end)
             if upto <= chunk.checked:
                 continue
-            targets = self.motion.converter.tool_targets(actions[:upto], chunk.q_reference)
+            if chunk.tool_path is None:
+                chunk.tool_path = self.motion.converter.tool_path(chunk.q_reference)
+            targets = chunk.tool_path.extend(actions[chunk.checked : upto])
             lim = self.motion.limits
             outside = np.any((targets < lim.workspace_min_m) | (targets > lim.workspace_max_m), axis=1)
-            outside[: chunk.checked] = False
             if outside.any():
-                i = int(np.argmax(outside))
-                raise SafetyViolation(f"chunk {chunk.handle.chunk_id} action {i}: target tool position "
-                                      f"{np.round(targets[i], 4).tolist()} m outside the workspace box: "
+                j = int(np.argmax(outside))
+                raise SafetyViolation(f"chunk {chunk.handle.chunk_id} action {chunk.checked + j}: target tool position "
+                                      f"{np.round(targets[j], 4).tolist()} m outside the workspace box: "
                                       "refused before it executes")  # fmt: skip
             chunk.checked = upto
 

@@ -90,3 +90,24 @@ def test_each_pose_action_is_solved_once_and_the_kept_solution_is_what_solving_a
         before = kin.ik_calls
         kept.convert(path[-1])
         assert kin.ik_calls == before + 1
+
+
+def test_a_chunk_released_in_parts_composes_each_action_once_and_as_a_whole_release_would():
+    actions = np.array([[0.004, 0.0, 0.001 * i, 0.0, 0.0, 0.01, 0.5] for i in range(10)])
+    for representation in ("ee_chunk_relative", "ee_incremental"):
+        kin = Nova2Kinematics()
+        whole = ActionConverter(representation, EE, "base", kin).tool_path(Q0).extend(actions)
+        converter = ActionConverter(representation, EE, "base", kin)
+        path = converter.tool_path(Q0)
+        composed = []
+        scratch = path._scratch
+        original = scratch.target_pose
+
+        def counted(action, composed=composed, original=original):
+            composed.append(action)
+            return original(action)
+
+        scratch.target_pose = counted
+        parts = np.concatenate([path.extend(actions[:4]), path.extend(actions[4:])])  # urgent, then the tail
+        assert np.allclose(parts, whole, atol=1e-12), representation
+        assert len(composed) == len(actions), f"{representation}: {len(composed)} compositions"
