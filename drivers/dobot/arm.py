@@ -110,6 +110,7 @@ class NovaArm:
 
     # ------------------------------------------------------------ state
     def state(self) -> ArmState:
+        self.feedback.refresh()
         record, received = self.feedback.latest()
         if self.feedback.lost_reason:
             raise ConnectionError(self.feedback.lost_reason)

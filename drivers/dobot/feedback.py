@@ -4,10 +4,16 @@ Packets are framed by MessageSize and validated (MessageSize and TestValue); aft
 truncated packet the stream is resynchronised on the next valid header. The state is stale
 when no valid packet arrived for ``stale_after_s``. All robot state the app uses comes from
 here, not from polling the dashboard. A lost connection is reported, never silently retried.
+
+Readers call :meth:`FeedbackClient.refresh` first: it takes in what the socket already holds on the
+caller's thread, so that packets which arrived on time are not judged stale because the reader
+thread was kept from running (another thread of the process holding the GIL: seen for 330 ms in
+`record --mock`, with 41 packets waiting in the socket).
 """
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import threading
@@ -36,6 +42,8 @@ class FeedbackClient:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._fresh = threading.Condition(self._lock)
+        self._read_lock = threading.Lock()  # one reader of the socket at a time: the thread or refresh()
+        self._buffer = bytearray()
 
     def start(self) -> FeedbackClient:
         self.stop()
@@ -43,6 +51,8 @@ class FeedbackClient:
             self._sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
         except OSError as exc:
             raise ConnectionError(f"feedback {self.host}:{self.port}: cannot connect: {exc}") from None
+        self._sock.setblocking(False)  # the thread waits in select(); recv() only takes what is there
+        self._buffer = bytearray()
         self._stop.clear()
         self.lost_reason = None
         self._thread = threading.Thread(target=self._run, name="dobot-feedback", daemon=True)
@@ -88,23 +98,39 @@ class FeedbackClient:
                 raise ConnectionError(self.lost_reason)
             return self._latest
 
-    def _run(self) -> None:
-        buffer = bytearray()
+    def refresh(self) -> None:
+        """Take in the packets the socket holds now, without waiting (see the module's note)."""
         sock = self._sock
-        sock.settimeout(0.2)
+        if sock is not None and self.lost_reason is None:
+            self._read_pending(sock)
+
+    def _run(self) -> None:
+        sock = self._sock
         while not self._stop.is_set():
             try:
-                data = sock.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError as exc:
+                readable, _, _ = select.select([sock], [], [], 0.2)
+            except (OSError, ValueError) as exc:  # the socket was closed under us (stop())
                 self._report_lost(str(exc))
                 return
-            if not data:
-                self._report_lost("closed by the controller")
+            if readable and not self._read_pending(sock):
                 return
-            buffer += data
-            self._consume(buffer)
+
+    def _read_pending(self, sock: socket.socket) -> bool:
+        """Everything the socket holds, parsed; False once the connection is lost."""
+        with self._read_lock:
+            while True:
+                try:
+                    data = sock.recv(65536)
+                except BlockingIOError:
+                    return True
+                except OSError as exc:
+                    self._report_lost(str(exc))
+                    return False
+                if not data:
+                    self._report_lost("closed by the controller")
+                    return False
+                self._buffer += data
+                self._consume(self._buffer)
 
     def _consume(self, buffer: bytearray) -> None:
         while len(buffer) >= p.PACKET_SIZE:

@@ -177,6 +177,28 @@ def test_arm_state_raises_when_feedback_stalls(arm, mock):
     assert wait_until(lambda: _raises(arm.state, StaleFeedbackError), 2)
 
 
+def test_packets_that_arrived_on_time_are_fresh_after_the_reader_thread_was_kept_out():
+    """Another thread holding the GIL (here a long C call; in `record --mock`, LeRobot's loop) keeps the feedback
+    thread from reading: the packets wait in the socket, and state() takes them in rather than report the
+    controller stale (on main this raised "no valid feedback for 0.3 s" with 41 packets waiting)."""
+    from drivers.mock.process import MockProcess
+
+    with MockProcess(MockSettings()) as mock:  # the controller sends on, whatever this process does
+        arm = NovaArm(robot_cfg(mock), stale_after_s=0.2)
+        arm.connect()
+        try:
+            arm.state()
+            start = time.monotonic()
+            math.factorial(150_000)  # holds the GIL throughout: the feedback thread cannot run
+            held_s = time.monotonic() - start
+            assert held_s > 0.25, f"the GIL was held only {held_s:.3f} s: nothing tested"
+            assert arm.state().received_ns > time.monotonic_ns() - 0.05e9
+            mock.call("stall_feedback")
+            assert wait_until(lambda: _raises(arm.state, StaleFeedbackError), 2)  # a silent controller still is
+        finally:
+            arm.close()
+
+
 def _raises(fn, exc):
     try:
         fn()
