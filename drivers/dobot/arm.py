@@ -110,11 +110,11 @@ class NovaArm:
 
     # ------------------------------------------------------------ state
     def state(self) -> ArmState:
-        self.feedback.refresh()
+        stale = self.feedback.stale  # first: judging it may take in packets waiting in the socket
         record, received = self.feedback.latest()
         if self.feedback.lost_reason:
             raise ConnectionError(self.feedback.lost_reason)
-        if record is None or self.feedback.stale:
+        if record is None or stale:
             raise StaleFeedbackError(
                 f"no valid feedback for {self.feedback.age_s():.3f} s (limit {self.feedback.stale_after_s} s)"
             )

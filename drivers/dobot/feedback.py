@@ -5,10 +5,10 @@ truncated packet the stream is resynchronised on the next valid header. The stat
 when no valid packet arrived for ``stale_after_s``. All robot state the app uses comes from
 here, not from polling the dashboard. A lost connection is reported, never silently retried.
 
-Readers call :meth:`FeedbackClient.refresh` first: it takes in what the socket already holds on the
-caller's thread, so that packets which arrived on time are not judged stale because the reader
-thread was kept from running (another thread of the process holding the GIL: seen for 330 ms in
-`record --mock`, with 41 packets waiting in the socket).
+Before the state is judged stale, what the socket already holds is taken in on the caller's thread
+(:meth:`FeedbackClient.refresh`), so that packets which arrived on time are not judged stale because
+the reader thread was kept from running (another thread of the process holding the GIL: seen for
+330 ms in `record --mock`, with 41 packets waiting in the socket). Read the state after ``stale``.
 """
 
 from __future__ import annotations
@@ -82,6 +82,10 @@ class FeedbackClient:
 
     @property
     def stale(self) -> bool:
+        """No valid packet for ``stale_after_s``, counting those already waiting in the socket."""
+        if self.age_s() <= self.stale_after_s:
+            return False
+        self.refresh()
         return self.age_s() > self.stale_after_s
 
     @property

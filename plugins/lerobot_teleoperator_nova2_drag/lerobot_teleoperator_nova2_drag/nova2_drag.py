@@ -112,9 +112,9 @@ class Nova2Drag(Teleoperator):
             raise DeviceNotConnectedError(f"{self} is not connected")
         if self.feedback.lost_reason:
             raise ConnectionError(self.feedback.lost_reason)
-        self.feedback.refresh()  # packets waiting in the socket count: LeRobot's loop may keep the reader thread out
+        stale = self.feedback.stale  # first: packets waiting in the socket count (LeRobot's loop may hold the GIL)
         record, _ = self.feedback.latest()
-        if record is None or self.feedback.stale:
+        if record is None or stale:
             raise TimeoutError(f"nova2_drag: no valid feedback packet for {self.feedback.age_s():.3f} s")
         return np.radians(np.asarray(record["QActual"], dtype=float))
 
