@@ -453,6 +453,7 @@ class ControllerProcess:
         # releasing late (a stalled chunk finishing after the episode) never writes into unmapped memory.
         self.publish_lock = threading.Lock()
         self.exchange_open = False
+        self._last_state_record = None  # the last whole state record read (see state())
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ControllerProcess:
@@ -544,8 +545,12 @@ class ControllerProcess:
         if self.dead_reason is not None or not self.exchange_open:
             raise ControllerDied(self.dead_reason or "the controller process is closed")
         record = x.read_locked(self.ex["state"])
-        if record is None:
-            raise StaleFeedbackError("the controller process's state is being written")
+        if record is None:  # the writer is mid-write (preempted on a loaded machine): its last whole record,
+            record = self._last_state_record  # judged by its age below like any other
+            if record is None:
+                raise StaleFeedbackError("the controller process's state is being written")
+        else:
+            self._last_state_record = record
         problem = x.text(record["problem"])
         if problem.startswith("lost: "):
             raise ConnectionError(problem[len("lost: ") :])

@@ -144,6 +144,33 @@ def test_exchange_sequence_lock_gives_whole_records():
         ex.close()
 
 
+def test_a_state_record_caught_mid_write_reads_as_the_last_whole_one_until_it_is_stale(monkeypatch):
+    """The controller preempted between its two sequence increments (a loaded machine) is no fault: the main
+    process reads the last whole state, judged by its age; a writer that never lets go ends as stale feedback."""
+    from app.servo import exchange as x
+    from app.servo.controller_process import ControllerProcess
+    from drivers.dobot.arm import ArmState, StaleFeedbackError
+
+    cfg = sim_cfg()
+    handle = ControllerProcess(cfg)
+    handle.ex, handle.exchange_open = x.Exchange.create(cfg.policy.chunk_size, cfg.policy.features.action_dim), True
+    try:
+        q = np.arange(6.0) / 10
+        state = ArmState(q, np.zeros(6), q, np.zeros(3), np.zeros(3), 5, False, False, False, True, False, 0, 0,
+                         time.monotonic_ns())  # fmt: skip
+        x.write_state(handle.ex["state"], state)
+        assert handle.state().q_rad.tolist() == q.tolist()
+        handle.ex["state"]["seq"] += 1  # odd: the writer is between its two increments
+        handle.ex["state"]["q"] = np.full(6, 9.0)  # half-written
+        assert handle.state().q_rad.tolist() == q.tolist()
+        later = state.received_ns + int(2e9)
+        monkeypatch.setattr(time, "monotonic_ns", lambda: later)
+        with pytest.raises(StaleFeedbackError, match="published no state"):
+            handle.state()
+    finally:
+        handle.ex.close()
+
+
 URGENT = 4  # U: the paper-shaped sleeping model's tail (T_VLM 130 ms + 10 x T_D 20 ms) lands during action U-1
 MATCH = 0.02  # UAD's speed within 2% of vanilla's (the issue's target); measured within 0.6% (see the test)
 
