@@ -24,6 +24,7 @@ from app.errors import UserError
 from app.policy.engine import ChunkHandle, InferenceError
 from app.remote import uad_pb2, uad_pb2_grpc
 from app.remote.server import SESSION_KEY
+from app.remote.serving_checks import check_dialing
 
 
 def to_array(m: uad_pb2.Matrix) -> np.ndarray:
@@ -77,6 +78,7 @@ class RemoteEngine:
     def connect(self) -> RemoteEngine:
         """(Re)connect and check the server answers; the heartbeat starts."""
         self.close()
+        check_dialing(self.cfg, self.address)
         r = self.cfg.remote
         options = [("grpc.max_send_message_length", r.max_message_bytes),
                    ("grpc.max_receive_message_length", r.max_message_bytes)]  # fmt: skip

@@ -2,7 +2,8 @@
 
 :func:`check_serving` refuses, in one line, what would serve less safely than it looks: a TLS
 certificate without its key (or the reverse), a non-loopback bind without both TLS and a token, and
-the placeholder token shipped in ``deploy/inference-host/nova-uad.env``.
+the placeholder token shipped in ``deploy/inference-host/nova-uad.env``. The client side's counterpart is
+:func:`check_dialing`: a non-loopback address without TLS.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from app.errors import UserError
 PLACEHOLDER_TOKEN = "replace-with-a-long-random-token"  # deploy/inference-host/nova-uad.env as shipped
 
 
-def _is_loopback(address: str) -> bool:
+def is_loopback(address: str) -> bool:
     host = address.rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
@@ -34,8 +35,16 @@ def check_serving(cfg: Config, address: str, token: str | None) -> None:
     if token == PLACEHOLDER_TOKEN:
         raise UserError(f"{r.token_env} is the placeholder token shipped in deploy/inference-host/nova-uad.env; "
                         "set a long random one (e.g. `openssl rand -hex 32`) on both hosts")  # fmt: skip
-    if not _is_loopback(address):
+    if not is_loopback(address):
         missing = [what for what, ok in (("TLS (remote.tls_cert and remote.tls_key)", r.tls_cert),
                                          (f"a token ({r.token_env})", token)) if not ok]  # fmt: skip
         if missing:
             raise UserError(f"{address} is not a loopback address: {' and '.join(missing)} required to serve on it")
+
+
+def check_dialing(cfg: Config, address: str) -> None:
+    """Refuse, in one line, to dial a non-loopback policy server in plaintext: the token and the camera frames
+    would cross the network in the clear."""
+    if not cfg.remote.tls_cert and not is_loopback(address):
+        raise UserError(f"policy.remote {address} is not a loopback address: set remote.tls_cert (the server's "
+                        "certificate) to reach it over TLS; plaintext is refused")  # fmt: skip

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from app.config import CONFIG_DIR
+from app.errors import UserError
 from app.policy.engine import EngineSettings, InferenceEngine
 from app.remote.client import RemoteEngine, observation_message
 from app.remote.server import decode_observation, noise_from_seed, start_server
@@ -158,3 +159,15 @@ def test_a_robot_pc_that_would_convert_the_server_s_actions_differently_is_refus
                                         "policy.action_representation is ee_absolute: set it to ee_chunk_relative"):
         RemoteEngine(absolute).connect()
     RemoteEngine(cfg).connect().close()  # the refused one left no session behind
+
+
+@pytest.mark.parametrize("address", ["policy-host.invalid:50051", "10.0.0.7:50051", "[fd00::7]:50051"])
+def test_a_non_loopback_server_without_tls_is_refused_before_anything_is_dialed(remote_cfg, monkeypatch, address):
+    def dialed(*_args, **_kwargs):
+        raise AssertionError("a channel was opened")
+
+    monkeypatch.setattr(grpc, "insecure_channel", dialed)
+    monkeypatch.setattr(grpc, "secure_channel", dialed)
+    with pytest.raises(UserError, match="not a loopback address: set remote.tls_cert") as refused:
+        RemoteEngine(client_cfg(remote_cfg, address)).connect()
+    assert "\n" not in str(refused.value)
