@@ -28,7 +28,24 @@ from app.remote.serving_checks import check_dialing
 
 
 def to_array(m: uad_pb2.Matrix) -> np.ndarray:
+    if m.rows < 0 or m.cols < 0 or len(m.values) != m.rows * m.cols:
+        raise InferenceError(f"the server sent a {m.rows} x {m.cols} matrix with {len(m.values)} values")
     return np.asarray(m.values, dtype=np.float64).reshape(m.rows, m.cols)
+
+
+def checked_actions(part: uad_pb2.ChunkPart, chunk_size: int, action_dim: int) -> np.ndarray:
+    """A part's actions, refused (InferenceError) unless they are finite and fit the chunk: the urgent part at
+    most ``chunk_size`` rows, the tail exactly ``chunk_size``, each ``action_dim`` wide."""
+    actions = to_array(part.actions)
+    rows, cols = actions.shape
+    fits = rows == chunk_size if part.kind != uad_pb2.ChunkPart.URGENT else rows <= chunk_size
+    if cols != action_dim or not fits:
+        what = "urgent part" if part.kind == uad_pb2.ChunkPart.URGENT else "tail"
+        raise InferenceError(f"the server's {what} has {rows} x {cols} actions, the chunk is {chunk_size} x "
+                             f"{action_dim}; nothing released")  # fmt: skip
+    if not np.all(np.isfinite(actions)):
+        raise InferenceError("the server sent non-finite actions; nothing released")
+    return actions
 
 
 def encode_frame(image: np.ndarray, quality: int) -> bytes:
@@ -181,9 +198,7 @@ class RemoteEngine:
                     t.prefix_done_ns = offset + int(part.server_prefix_done_ms * 1e6)
                     t.network_ns = max(0, (now - t.send_ns) - int(part.server_release_ms * 1e6))
                 handle.num_urgent = part.num_urgent
-                actions = to_array(part.actions)
-                if not np.all(np.isfinite(actions)):
-                    raise InferenceError("the server sent non-finite actions; nothing released")
+                actions = checked_actions(part, self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
                 if part.kind == uad_pb2.ChunkPart.URGENT:
                     t.urgent_release_ns = now
                     handle._release_urgent(actions)

@@ -737,15 +737,16 @@ class ServoSession:
             if int(slot["chunk_id"]) != handle.chunk_id:
                 return  # the slot holds a newer chunk already
             if actions is not None:
-                n = len(actions)
-                slot["seq"] += 1
-                slot["actions"][:n] = np.asarray(actions, dtype=float)
-                slot["released"] = n
-                for key, value in fields.items():
-                    slot[key] = value
-                slot["seq"] += 1
-            else:
-                x.write_locked(slot, fields)
+                actions = np.asarray(actions, dtype=float)
+                horizon, width = slot["actions"].shape
+                if actions.ndim != 2 or actions.shape[1] != width or len(actions) > horizon:
+                    # Refused whole: the controller fails the chunk with this reason (a controlled stop).
+                    fields["error"] = x.encode(f"chunk {handle.chunk_id}: released actions of shape {actions.shape} "
+                                               f"do not fit its {horizon} x {width} slot")  # fmt: skip
+                else:
+                    fields["actions"] = np.concatenate([actions, np.zeros((horizon - len(actions), width))])
+                    fields["released"] = len(actions)
+            x.write_locked(slot, fields)
 
     # ------------------------------------------------------------------ what the episode runner reads
     def progress(self) -> tuple[int | None, int, int]:

@@ -121,11 +121,15 @@ class Exchange:
 
 
 def write_locked(record, fields: dict, seq_field: str = "seq") -> None:
-    """Write ``fields`` into ``record`` behind its sequence counter (one writer per record)."""
+    """Write ``fields`` into ``record`` behind its sequence counter (one writer per record). The counter is made
+    even again whatever happens: a value that does not fit raises here, after the fields before it were written,
+    and a counter left odd would have the reader wait for the record forever."""
     record[seq_field] += 1  # odd: being written
-    for key, value in fields.items():
-        record[key] = value
-    record[seq_field] += 1
+    try:
+        for key, value in fields.items():
+            record[key] = value
+    finally:
+        record[seq_field] += 1
 
 
 def read_locked(record, seq_field: str = "seq", tries: int = 1000):

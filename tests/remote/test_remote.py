@@ -171,3 +171,29 @@ def test_a_non_loopback_server_without_tls_is_refused_before_anything_is_dialed(
     with pytest.raises(UserError, match="not a loopback address: set remote.tls_cert") as refused:
         RemoteEngine(client_cfg(remote_cfg, address)).connect()
     assert "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize(
+    ("kind", "rows", "cols", "values", "reason"),
+    [
+        ("TAIL", 51, 7, 51 * 7, "tail has 51 x 7 actions, the chunk is 50 x 7"),
+        ("TAIL", 49, 7, 49 * 7, "tail has 49 x 7 actions"),
+        ("URGENT", 3, 8, 24, "urgent part has 3 x 8 actions"),
+        ("URGENT", 3, 7, 20, "a 3 x 7 matrix with 20 values"),
+    ],
+)
+def test_a_chunk_part_that_does_not_fit_the_chunk_is_refused_with_its_reason(kind, rows, cols, values, reason):
+    from app.policy.engine import InferenceError
+    from app.remote import uad_pb2
+    from app.remote.client import checked_actions
+
+    part = uad_pb2.ChunkPart(kind=getattr(uad_pb2.ChunkPart, kind))
+    part.actions.rows, part.actions.cols = rows, cols
+    part.actions.values.extend([0.0] * values)
+    with pytest.raises(InferenceError, match=reason):
+        checked_actions(part, 50, 7)
+    part.actions.rows = 3 if kind == "URGENT" else 50
+    del part.actions.values[:]
+    part.actions.cols = 7
+    part.actions.values.extend([0.0] * part.actions.rows * 7)
+    assert checked_actions(part, 50, 7).shape == (part.actions.rows, 7)

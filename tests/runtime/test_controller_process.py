@@ -171,6 +171,32 @@ def test_a_state_record_caught_mid_write_reads_as_the_last_whole_one_until_it_is
         handle.ex.close()
 
 
+@pytest.mark.parametrize("rows", [51, 0])
+def test_released_actions_that_do_not_fit_the_slot_fail_the_chunk_and_leave_the_slot_whole(rows):
+    """A tail with more rows than the chunk (a malformed remote ChunkPart), or the wrong width: the slot's
+    counter is even again and the controller reads the chunk as failed with the reason."""
+    from app.policy.engine import ChunkHandle
+    from app.servo import exchange as x
+    from app.servo.controller_process import ControllerProcess, ServoSession, SharedChunk
+
+    cfg = sim_cfg()
+    handle = ControllerProcess(cfg)
+    handle.ex, handle.exchange_open = x.Exchange.create(cfg.policy.chunk_size, cfg.policy.features.action_dim), True
+    try:
+        session = ServoSession(handle, 1)
+        chunk = ChunkHandle(7, 2)
+        session.offer_chunk(chunk, np.zeros(6), time.monotonic_ns())
+        chunk._release_urgent(np.ones((2, cfg.policy.features.action_dim)))
+        width = cfg.policy.features.action_dim + (0 if rows else 1)
+        chunk._release_all(np.ones((rows or cfg.policy.chunk_size, width)))
+        slot = handle.ex["chunks"][0]
+        assert int(slot["seq"]) % 2 == 0
+        actions, error = SharedChunk(slot, 7, 2).snapshot()
+        assert error and "do not fit its 50 x 7 slot" in error
+    finally:
+        handle.ex.close()
+
+
 URGENT = 4  # U: the paper-shaped sleeping model's tail (T_VLM 130 ms + 10 x T_D 20 ms) lands during action U-1
 MATCH = 0.02  # UAD's speed within 2% of vanilla's (the issue's target); measured within 0.6% (see the test)
 
