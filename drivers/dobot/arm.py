@@ -166,13 +166,13 @@ class NovaArm:
             raise QueueLagError(f"motion queue {lag} commands behind (limit {self.max_queue_lag})")
         sent_ns = time.monotonic_ns()
         reply = self.motion.request(p.servo_j(q_rad, t_s, aheadtime, gain, self.robot.firmware),
-                                    self.robot.servoj_reply_timeout_s)  # fmt: skip
+                                    self.robot.servoj_reply_timeout_s, queued=True)  # fmt: skip
         self.last_queue_id = int(reply.values[0]) if reply.values else self.last_queue_id
         self._sent.append((sent_ns, self.last_queue_id))
         return self.last_queue_id
 
     def mov_j(self, q_rad, acceleration_pct: int = 20, velocity_pct: int = 20) -> int:
-        reply = self.motion.request(p.mov_j(q_rad, acceleration_pct, velocity_pct))
+        reply = self.motion.request(p.mov_j(q_rad, acceleration_pct, velocity_pct), queued=True)
         self.last_queue_id = int(reply.values[0]) if reply.values else self.last_queue_id
         return self.last_queue_id
 

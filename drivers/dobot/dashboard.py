@@ -3,8 +3,12 @@
 One command in flight at a time: each call sends one command and reads its reply, so a
 ``stop()`` never waits behind queued motion longer than one in-flight reply (ServoJ is
 answered at once with its queue id, not when the motion is done). Each reply is matched on the
-command name it echoes: a line nobody asked for, or a duplicate of an earlier reply, is skipped
-(and counted in ``skipped_replies``) instead of shifting every later reply by one. A lost connection raises
+command name it echoes: a line nobody asked for, or a duplicate of a reply to another command, is
+skipped (and counted in ``skipped_replies``) instead of shifting every later reply by one. A queued
+command's reply (``queued=True``: ServoJ, MovJ) carries its queue id, new for every command, so a
+repeat of the last reply to that command is skipped too. A repeated reply to a status query
+(``RobotMode()`` answered twice) cannot be told from the next query's answer: it is taken as that
+answer, and the fresh one is skipped at the next command of another name. A lost connection raises
 :class:`ConnectionLostError` and stays lost until :meth:`connect` is called again; nothing
 reconnects, and no motion resumes, by itself.
 """
@@ -37,6 +41,7 @@ class DashboardClient:
         self._lock = threading.Lock()
         self.last_error: str | None = None
         self.skipped_replies = 0
+        self._last_queued: dict[str, p.Reply] = {}  # command name -> the last queued reply returned for it
 
     @property
     def connected(self) -> bool:
@@ -49,7 +54,7 @@ class DashboardClient:
         except OSError as exc:
             raise ConnectionLostError(f"{self.name} {self.host}:{self.port}: cannot connect: {exc}") from None
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock, self._reader, self._pending = sock, p.ReplyReader(), []
+        self._sock, self._reader, self._pending, self._last_queued = sock, p.ReplyReader(), [], {}
 
     def close(self) -> None:
         if self._sock is not None:
@@ -63,8 +68,9 @@ class DashboardClient:
         self.last_error = f"{self.name} {self.host}:{self.port}: connection lost ({why})"
         return ConnectionLostError(self.last_error)
 
-    def request(self, command: str, timeout_s: float | None = None) -> p.Reply:
-        """Send one command and return its reply; raises the protocol's error for a non-zero ErrorID."""
+    def request(self, command: str, timeout_s: float | None = None, queued: bool = False) -> p.Reply:
+        """Send one command and return its reply; raises the protocol's error for a non-zero ErrorID.
+        ``queued``: a motion command whose reply carries a queue id (see the module's docstring)."""
         with self._lock:
             if self._sock is None:
                 raise ConnectionLostError(self.last_error or f"{self.name}: not connected (call connect())")
@@ -72,18 +78,25 @@ class DashboardClient:
                 self._sock.sendall(command.encode("ascii"))
             except OSError as exc:
                 raise self._lost(str(exc)) from None
-            reply = self._read_one(timeout_s or self.reply_timeout_s, command)
+            reply = self._read_one(timeout_s or self.reply_timeout_s, command, queued)
         return reply.raise_for_error(command)
 
-    def _read_one(self, timeout_s: float, command: str) -> p.Reply:
-        """The reply to ``command``: the next one that echoes its name (Not-TCP-mode answers echo none)."""
+    def _read_one(self, timeout_s: float, command: str, queued: bool) -> p.Reply:
+        """The reply to ``command``: the next one that echoes its name (Not-TCP-mode answers echo none) and, for a
+        queued command, is not the last reply returned for it again (same queue id)."""
         wanted = _command_name(command)
         deadline = time.monotonic() + timeout_s
         while True:
             while self._pending:
                 reply = self._pending.pop(0)
-                if reply.not_tcp or _command_name(reply.command) == wanted:
+                if reply.not_tcp:
                     return reply
+                if _command_name(reply.command) == wanted:
+                    if not queued or not reply.values:  # a refusal (-1: queue full) carries no id
+                        return reply
+                    if reply != self._last_queued.get(wanted):
+                        self._last_queued[wanted] = reply
+                        return reply
                 self.skipped_replies += 1
             remaining = deadline - time.monotonic()
             if remaining <= 0:

@@ -51,6 +51,20 @@ def test_an_unsolicited_or_duplicated_reply_does_not_shift_later_replies(control
         arm.close()
 
 
+def test_a_duplicated_servoj_reply_is_skipped_by_its_queue_id(controller):
+    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
+    arm.connect()
+    try:
+        arm.enable()
+        first = arm.servo_j(HOME, 0.008, 50, 500)
+        controller.duplicate_replies(1)
+        ids = [arm.servo_j(HOME, 0.008, 50, 500) for _ in range(3)]  # the same command text each time
+        assert ids == [first + 1, first + 2, first + 3]  # each its own reply, not the one before it
+        assert arm.dashboard.skipped_replies == 1
+    finally:
+        arm.close()
+
+
 # ---------------------------------------------------------------- a slow controller
 
 
