@@ -409,6 +409,12 @@ class ServoLoop:
         if self._stop_in_place:
             return
         self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
+        if self.heartbeat is not None:
+            self.heartbeat()
+        # A ServoJ reply that came late (the fault that may have started this stop): braking goes on on the same
+        # link if it is in within a servo period; if not, nothing more is queued behind it and Stop() reconnects
+        # (within the fault's detection target: the reply timeout + 2 servo periods to the first stop command).
+        self.arm.motion.settle(self.period_s)
         deadline = time.monotonic() + BRAKE_TIMEOUT_S
         next_tick = time.monotonic()
         while self.arm.dashboard.connected and time.monotonic() < deadline and (
@@ -416,6 +422,8 @@ class ServoLoop:
             if self._cut_braking.is_set():
                 self.stop_reason = f"{self.stop_reason}; braking cut short by a second stop request"
                 return
+            if self.heartbeat is not None:  # a late reply to the tick's ServoJ, then one to this: each within the limit
+                self.heartbeat()
             try:
                 q, self._pending = (self._pending if self._pending is not None else self.motion.tick()), None
                 self._send(q)

@@ -187,7 +187,7 @@ class NovaArm:
         self.dashboard.request("Stop()", max(self.robot.reply_timeout_s, STOP_DELIVERY_S))
 
     def stop_reconnecting(self, within_s: float = STOP_DELIVERY_S) -> None:
-        """Stop(); if the dashboard link is gone (a reply timeout closes it), reconnect to deliver it, for up
+        """Stop(); if the dashboard link is gone (lost, or two replies late), reconnect to deliver it, for up
         to ``within_s``. Nothing else is ever sent on the new connection: motion does not resume by itself."""
         try:
             self.stop()

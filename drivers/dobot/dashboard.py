@@ -8,7 +8,11 @@ skipped (and counted in ``skipped_replies``) instead of shifting every later rep
 command's reply (``queued=True``: ServoJ, MovJ) carries its queue id, new for every command, so a
 repeat of the last reply to that command is skipped too. A repeated reply to a status query
 (``RobotMode()`` answered twice) cannot be told from the next query's answer: it is taken as that
-answer, and the fresh one is skipped at the next command of another name. A lost connection raises
+answer, and the fresh one is skipped at the next command of another name. A reply later than its
+timeout raises :class:`ReplyTimeoutError` and is owed: skipped when it comes, so the next command (the
+controlled stop's first ServoJ) still goes out on the same link once :meth:`DashboardClient.settle` has
+seen it come; a second reply missing while one is owed means the stream is out of step, and the link is
+closed as lost. A lost connection raises
 :class:`ConnectionLostError` and stays lost until :meth:`connect` is called again; nothing
 reconnects, and no motion resumes, by itself.
 """
@@ -42,6 +46,7 @@ class DashboardClient:
         self.last_error: str | None = None
         self.skipped_replies = 0
         self._last_queued: dict[str, p.Reply] = {}  # command name -> the last queued reply returned for it
+        self._owed: str | None = None  # the command whose reply timed out and has not come yet
 
     @property
     def connected(self) -> bool:
@@ -55,6 +60,7 @@ class DashboardClient:
             raise ConnectionLostError(f"{self.name} {self.host}:{self.port}: cannot connect: {exc}") from None
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._sock, self._reader, self._pending, self._last_queued = sock, p.ReplyReader(), [], {}
+        self._owed = None
 
     def close(self) -> None:
         if self._sock is not None:
@@ -81,6 +87,44 @@ class DashboardClient:
             reply = self._read_one(timeout_s or self.reply_timeout_s, command, queued)
         return reply.raise_for_error(command)
 
+    def settle(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for an owed reply (see the module's docstring): True when none is owed any
+        more, the link in step; False, with the link closed as lost, when it did not come. Nothing is sent: a
+        controller that stopped answering gets no more commands queued behind the unanswered one."""
+        with self._lock:
+            if self._sock is None:
+                return False
+            deadline = time.monotonic() + timeout_s
+            while self._owed is not None:
+                for i, reply in enumerate(self._pending):
+                    if not reply.not_tcp and _command_name(reply.command) == self._owed:
+                        del self._pending[i]
+                        self._owed = None
+                        self.skipped_replies += 1
+                        return True
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    self._lost(f"no late reply to {self._owed} within {timeout_s} s")
+                    return False
+                try:
+                    self._receive(remaining)
+                except ConnectionLostError:
+                    return False
+            return True
+
+    def _receive(self, timeout_s: float) -> None:
+        """Whatever the controller sent within ``timeout_s``, framed into ``_pending``."""
+        self._sock.settimeout(timeout_s)
+        try:
+            data = self._sock.recv(65536)
+        except TimeoutError:
+            return
+        except OSError as exc:
+            raise self._lost(str(exc)) from None
+        if not data:
+            raise self._lost("closed by the controller")
+        self._pending.extend(self._reader.feed(data))
+
     def _read_one(self, timeout_s: float, command: str, queued: bool) -> p.Reply:
         """The reply to ``command``: the next one that echoes its name (Not-TCP-mode answers echo none) and, for a
         queued command, is not the last reply returned for it again (same queue id)."""
@@ -91,7 +135,12 @@ class DashboardClient:
                 reply = self._pending.pop(0)
                 if reply.not_tcp:
                     return reply
-                if _command_name(reply.command) == wanted:
+                name = _command_name(reply.command)
+                if name == self._owed:  # the late reply: its command raised already, and replies come in order
+                    self._owed = None
+                    self.skipped_replies += 1
+                    continue
+                if name == wanted:
                     if not queued or not reply.values:  # a refusal (-1: queue full) carries no id
                         return reply
                     if reply != self._last_queued.get(wanted):
@@ -100,19 +149,12 @@ class DashboardClient:
                 self.skipped_replies += 1
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                # The stream is no longer in step with our commands: treat it as lost.
-                self._lost("reply timeout")
+                if self._owed is not None:  # two replies missing: the stream is no longer in step with our commands
+                    self._lost("reply timeout")
+                else:
+                    self._owed = wanted
                 raise ReplyTimeoutError(f"{self.name}: no reply to {command} within {timeout_s} s")
-            self._sock.settimeout(remaining)
-            try:
-                data = self._sock.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError as exc:
-                raise self._lost(str(exc)) from None
-            if not data:
-                raise self._lost("closed by the controller")
-            self._pending.extend(self._reader.feed(data))
+            self._receive(remaining)
 
 
 def _command_name(text: str) -> str:

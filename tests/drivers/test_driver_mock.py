@@ -139,7 +139,10 @@ def test_delayed_reply_times_out(mock):
     mock.delay_replies(0.3)
     with pytest.raises(ReplyTimeoutError):
         client.request("RobotMode()")
-    assert not client.connected
+    assert client.connected  # one late reply is owed (skipped when it comes), not a lost link
+    with pytest.raises(ReplyTimeoutError):
+        client.request("RobotMode()")
+    assert not client.connected  # a second one missing while the first is owed: out of step, closed
 
 
 def test_one_dashboard_client_at_a_time(arm, mock):

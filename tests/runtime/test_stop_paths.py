@@ -86,6 +86,34 @@ def test_a_slow_servoj_reply_is_a_fault_within_its_deadline_and_stop_still_arriv
         arm.close()
 
 
+def test_after_one_slow_servoj_reply_the_next_command_still_goes_out_on_the_same_link(controller):
+    """The controlled stop that follows a late reply brakes along its plan: its first ServoJ is sent and answered
+    on the link the late reply came on (that reply is skipped); a reply that does not come closes the link, and
+    nothing more is queued behind it."""
+    arm = NovaArm(robot_cfg(controller, servoj_reply_timeout_s=0.032), stale_after_s=0.3)
+    arm.connect()
+    try:
+        arm.enable()
+        first = arm.servo_j(HOME, 0.008, 50, 500)
+        controller.delay_replies(0.1)
+        with pytest.raises(ReplyTimeoutError):
+            arm.servo_j(HOME, 0.008, 50, 500)
+        controller.delay_replies(0.0)
+        before = time.monotonic_ns()
+        assert arm.motion.settle(0.2)  # what the controlled stop does first: the late reply came
+        assert arm.servo_j(HOME, 0.008, 50, 500) == first + 2  # its own reply, not the late one
+        assert len(controller.arrivals("servoj", before)) == 1 and arm.dashboard.connected
+        controller.delay_replies(0.3)
+        with pytest.raises(ReplyTimeoutError):
+            arm.servo_j(HOME, 0.008, 50, 500)
+        before = time.monotonic_ns()
+        assert not arm.motion.settle(0.05) and not arm.dashboard.connected  # it did not come: nothing queued
+        assert not controller.arrivals("servoj", before)
+    finally:
+        controller.delay_replies(0.0)
+        arm.close()
+
+
 @pytest.mark.parametrize("delay_s", [0.4, 2.0])
 def test_slow_replies_during_an_episode_end_in_a_delivered_stop(tmp_path, delay_s):
     cfg = sim_cfg(**{"robot.servoj_reply_timeout_s": 0.1})
