@@ -135,7 +135,6 @@ def run_task_command(args) -> int:
         say(f"run directory: {run.path}")
         return 0
 
-    from app.policy.loading import load_policy, resolve
     from app.runtime.episode import connect_hardware
     from app.runtime.session import SimWorld, build_engine
 
@@ -158,11 +157,13 @@ def run_task_command(args) -> int:
                     raise UserError("instruction not confirmed; nothing was run")
             loaded = None
             if args.stand_in is None and not cfg.policy.remote:
+                from app.policy.loading import load_policy  # LeRobot's policies: seconds of imports a stand-in skips
+
                 loaded = load_policy(cfg.policy)
                 say(f"pre-flight: policy loaded from {loaded.checkpoint_dir}")
             engine, parameters = build_engine(run_cfg, loaded, args.stand_in, say)
             if run is None:
-                ckpt = checkpoint_identity(resolve(cfg.policy.checkpoint_dir)) if loaded is not None else None
+                ckpt = checkpoint_identity(loaded.checkpoint_dir) if loaded is not None else None
                 created = datetime.now(UTC).isoformat(timespec="seconds")
                 meta = {"task": task.name, "mode": cfg.uad.mode, "episodes": target, "mock": mock,
                         "checkpoint": ckpt, "code_version": code_version(), "parameters": parameters,
