@@ -76,10 +76,10 @@ def test_missing_dirs_and_incompatible_checkpoint(tiny_dir, tiny_policy_cfg, tmp
 
 def test_cli_make_tiny_policy_and_bench(tmp_path):
     out = tmp_path / "tiny"
-    run = [sys.executable, "-m", "app.cli"]
-    proc = subprocess.run([*run, "make-tiny-policy", str(out)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    made = run_cli("make-tiny-policy", out)  # in-process, as the bench below: no second PyTorch import
+    assert made.returncode == 0, made.stderr
     assert (out / "model.safetensors").exists() and (out / "tokenizer").is_dir()
+    run = [sys.executable, "-m", "app.cli"]  # the refusal comes before PyTorch is imported: a real process is cheap
     again = subprocess.run([*run, "make-tiny-policy", str(out)], capture_output=True, text=True, timeout=120)
     assert again.returncode != 0 and "--force" in again.stderr and "Traceback" not in again.stderr
     bench = run_cli("bench", "inference", "--repeats", "2", "--json", "--checkpoint", out, "--tokenizer",
