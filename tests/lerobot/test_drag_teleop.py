@@ -2,8 +2,6 @@
 and commands nothing to the arm while dragging; the teleoperator reads the feedback port only (its own connection)
 and returns the pose the hand holds the arm at, with the robot's action names; the jaw button toggles the gripper."""
 
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -22,24 +20,9 @@ SCRIPT = HandScript(translation_m=(0.10, 0.0, 0.0), rotation_rad=0.2, duration_s
                     jaw_presses_s=(0.5,))  # fmt: skip
 
 
-def test_lerobot_builds_the_teleoperator_and_lerobot_teleoperate_lists_it_beside_the_robot(tmp_path):
-    code = "\n".join([
-        "import contextlib, sys",
-        "from lerobot.utils.import_utils import register_third_party_plugins",
-        "register_third_party_plugins()",
-        "from lerobot.teleoperators.config import TeleoperatorConfig",
-        "from lerobot.teleoperators.utils import make_teleoperator_from_config",
-        "t = make_teleoperator_from_config(TeleoperatorConfig.get_choice_class('nova2_drag')())",
-        "print(type(t).__module__, type(t).__name__, list(t.action_features))",
-        "from lerobot.scripts import lerobot_teleoperate",
-        "sys.argv = ['lerobot-teleoperate', '--help']",
-        "with contextlib.suppress(SystemExit):",
-        "    lerobot_teleoperate.main()",
-    ])  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert "lerobot_teleoperator_nova2_drag.nova2_drag Nova2Drag" in out.stdout and str(NAMES) in out.stdout
-    choices = [line for line in out.stdout.splitlines() if "--teleop.type {" in line or "--robot.type {" in line]
+def test_lerobot_builds_the_teleoperator_and_lerobot_teleoperate_lists_it_beside_the_robot(lerobot_discovery):
+    assert f"teleoperator: lerobot_teleoperator_nova2_drag.nova2_drag Nova2Drag {NAMES}" in lerobot_discovery
+    choices = [line for line in lerobot_discovery.splitlines() if "--teleop.type {" in line or "--robot.type {" in line]
     assert any("nova2_drag" in line for line in choices) and any("dobot_nova2" in line for line in choices)
 
 

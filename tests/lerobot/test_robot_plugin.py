@@ -1,8 +1,6 @@
 """`--robot.type=dobot_nova2`: LeRobot finds it as an installed plugin, and every action it sends goes through
 nova-uad's IK, streamer, safety checker and watchdogs (judged on the mock's side of the wire)."""
 
-import subprocess
-import sys
 import threading
 import time
 
@@ -84,21 +82,10 @@ def servoj_targets(controller):
     return [c for c in controller.snapshot(100000)["commands"] if c.lower().startswith("servoj")]
 
 
-def test_lerobot_discovers_the_installed_plugin_distribution(tmp_path):
-    code = "\n".join([
-        "import pathlib",
-        "from lerobot.utils.import_utils import register_third_party_plugins",
-        "register_third_party_plugins()",
-        "from lerobot.robots.config import RobotConfig",
-        "from lerobot.robots.utils import make_robot_from_config",
-        f"config = RobotConfig.get_choice_class('dobot_nova2')(calibration_dir=pathlib.Path({str(tmp_path)!r}))",
-        "r = make_robot_from_config(config)",
-        "print(type(r).__module__, type(r).__name__, sorted(r.action_features))",
-    ])  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert "lerobot_robot_dobot_nova2.dobot_nova2 DobotNova2" in out.stdout
-    assert "'x_m'" in out.stdout and "'gripper'" in out.stdout
+def test_lerobot_discovers_the_installed_plugin_distribution(lerobot_discovery):
+    (line,) = [line for line in lerobot_discovery.splitlines() if line.startswith("robot: ")]
+    assert line.startswith("robot: lerobot_robot_dobot_nova2.dobot_nova2 DobotNova2 ")
+    assert "'x_m'" in line and "'gripper'" in line
 
 
 def test_features_are_named_after_the_feature_mapping(tmp_path):
