@@ -13,14 +13,21 @@ Each field has one writer. Multi-field values that a reader must see whole (a ch
 arm state) sit behind a sequence lock: the writer makes the counter odd, writes, makes it even;
 a reader copies and retries if the counter was odd or changed. Rings are append-only with a
 write count; the reader keeps its own read count. Strings are fixed-size UTF-8 bytes.
+
+The stores are plain numpy writes with no memory barriers. That is correct on x86-64, whose stores
+become visible to other cores in program order; on a weaker memory model (aarch64) a reader could
+see the even counter before the fields written under it. :func:`check_memory_model` refuses such a
+machine, and the README lists x86-64 only.
 """
 
 from __future__ import annotations
 
+import platform
 from multiprocessing import shared_memory
 
 import numpy as np
 
+from app.errors import UserError
 from app.metrics.timeline import ExecutedAction
 from drivers.dobot.arm import ArmState
 
@@ -82,6 +89,17 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
     ])  # fmt: skip
 
 
+ORDERED_STORE_MACHINES = ("x86_64", "amd64")
+
+
+def check_memory_model() -> None:
+    """Refuse a machine whose stores may reach another core out of order (see the module's docstring)."""
+    machine = platform.machine()
+    if machine.lower() not in ORDERED_STORE_MACHINES:
+        raise UserError(f"this machine is {machine}: the controller process's shared memory is correct only on "
+                           "x86-64, whose stores reach other cores in order (see app/servo/exchange.py)")  # fmt: skip
+
+
 class Exchange:
     """The block and a typed view of it; ``create`` in the main process, ``attach`` in the controller."""
 
@@ -91,6 +109,7 @@ class Exchange:
 
     @classmethod
     def create(cls, horizon: int, action_dim: int) -> Exchange:
+        check_memory_model()
         dtype = exchange_dtype(horizon, action_dim)
         memory = shared_memory.SharedMemory(create=True, size=dtype.itemsize)
         memory.buf[:] = bytes(dtype.itemsize)

@@ -296,3 +296,15 @@ def test_uad_keeps_vanillas_speed_across_the_urgent_to_tail_boundary(tmp_path, m
     assert abs(median - 1) <= MATCH, figures
     assert all(abs(r - 1) <= MATCH for r in at_u.values()), figures
     assert sum(abs(r - 1) > MATCH for r in worst.values()) <= len(common) // 4, figures  # one glitch in 4 allowed
+
+
+@pytest.mark.parametrize("machine", ["aarch64", "arm64", "riscv64"])
+def test_the_controller_refuses_a_machine_whose_stores_may_be_reordered(monkeypatch, machine):
+    import platform
+
+    from app.errors import UserError
+    from app.servo.controller_process import ControllerProcess
+
+    monkeypatch.setattr(platform, "machine", lambda: machine)
+    with pytest.raises(UserError, match=f"this machine is {machine}: .* correct only on x86-64"):
+        ControllerProcess(sim_cfg()).start()
