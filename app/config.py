@@ -200,6 +200,9 @@ class ControllerConfig:
     # (while the arm moves). Above the overrun tolerance (3 late ticks of 1.5 periods), so late is not hung;
     # a controller that dies is seen at once, whatever this is.
     stall_periods: float = field(default=6.0, metadata=_check(1.0, 1000.0))
+    # A policy chunk whose observation is older than this when its first action would start is refused (a
+    # controlled stop): the world it was computed for is gone. Above any chunk time measured on these machines.
+    max_chunk_age_s: float = field(default=1.0, metadata=_check(0.05, 10.0))
 
 
 @dataclass(frozen=True)

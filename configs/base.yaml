@@ -107,6 +107,7 @@ controller:                    # the servo loop's own process (owns the arm's co
   max_consecutive_overruns: 3  # more late ticks in a row (later than 1.5 servo periods) is a fault: controlled stop
   stall_periods: 6             # silent this many servo periods while moving = hung (above the overrun tolerance);
                                # a controller that dies is seen at once
+  max_chunk_age_s: 1.0         # a policy chunk whose observation is older when it would start is refused: stop
 
 remote:                        # remote inference: `nova-uad serve` on a GPU host, policy.remote on the robot PC
   bind: 127.0.0.1:50051        # the server's interface:port (loopback by default; a LAN address to serve a robot PC)

@@ -83,6 +83,7 @@ class ActiveChunk:
     end: int  # one past the last action to execute
     checked: int = 0  # actions whose targets were checked against the workspace box
     tool_path: object = None  # ToolPath of the checked actions (composed once each)
+    started: bool = False  # its first action has started (its age was judged then)
 
 
 class ServoLoop:
@@ -224,6 +225,9 @@ class ServoLoop:
             raise Fault(f"inference failed: {error}")
         if actions is None or len(actions) <= chunk.index:
             return False
+        if not chunk.started:
+            self._refuse_if_stale(chunk, now_ns)
+            chunk.started = True
         i = chunk.index
         self._following_key, following, following_q = self._following_for(chunk, i, actions)
         # The next action of this chunk is the tail still being denoised: keep the pace until it lands.
@@ -243,6 +247,18 @@ class ServoLoop:
         with self._lock:
             chunk.index += 1
         return True
+
+    def _refuse_if_stale(self, chunk: ActiveChunk, now_ns: int) -> None:
+        """A policy chunk whose observation is older than ``controller.max_chunk_age_s`` as its first action would
+        start ends the episode there. Streamed actions (a LeRobot robot, a replay) come without an observation: not
+        judged."""
+        if chunk.handle.streamed:
+            return
+        age_s = (now_ns - chunk.request_ns) / 1e9
+        limit = self.cfg.controller.max_chunk_age_s
+        if age_s > limit:
+            raise Fault(f"chunk {chunk.handle.chunk_id}: its observation is {age_s:.2f} s old as it would start "
+                        f"(limit controller.max_chunk_age_s {limit} s): refused")  # fmt: skip
 
     def _following_for(self, chunk: ActiveChunk, i: int, actions, known: tuple | None = None):
         """What action ``i`` of ``chunk`` passes towards, if it is known yet: (key, next action of this

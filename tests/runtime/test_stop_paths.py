@@ -197,6 +197,38 @@ def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(contr
         arm.close()
 
 
+@pytest.mark.parametrize("age_s", [0.0, 1.5])
+def test_a_chunk_whose_observation_is_too_old_is_refused_before_its_first_action(controller, age_s):
+    from app.benches.control import CirclePath, ReleasedChunk
+    from app.control.motion import MotionController
+    from app.servo.loop import ServoLoop
+
+    cfg = sim_cfg()
+    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
+    arm.connect()
+    arm.enable()
+    try:
+        deadline = time.monotonic() + 2.0
+        while not arm.state().enabled and time.monotonic() < deadline:
+            time.sleep(0.01)
+        loop = ServoLoop(cfg, arm, MotionController(cfg))
+        threading.Thread(target=loop.run, daemon=True).start()
+        path = CirclePath(cfg)
+        actions = np.array([path.action(k) for k in range(cfg.policy.chunk_size)])
+        loop.offer_chunk(ReleasedChunk(1, actions, 2), arm.state().q_rad, time.monotonic_ns() - int(age_s * 1e9))
+        time.sleep(0.3)
+        loop.request_stop("test over")
+        assert loop.finished.wait(5.0)
+        if age_s:
+            assert loop.faulted and "chunk 1: its observation is 1.5" in loop.stop_reason, loop.stop_reason
+            assert "controller.max_chunk_age_s 1.0 s" in loop.stop_reason and not loop.executed
+        else:
+            assert not loop.faulted and len(loop.executed) >= 3, loop.stop_reason
+        assert controller.commands_received[-1] == "Stop()"
+    finally:
+        arm.close()
+
+
 def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
     lower, upper = np.full(6, -1.0), np.full(6, 1.0)
     s = ServoStreamer(lower, upper, np.full(6, 1.57), np.full(6, 4.0), np.full(6, 40.0), 0.008, 0.05)
