@@ -21,7 +21,11 @@ relative actions are a training-time choice (LeRobot's ``use_relative_actions``)
 
 The dataset is always left valid: ``finalize()`` runs on every exit path (the end, an error, Ctrl-C,
 SIGTERM, SIGHUP); an episode cut short by a signal is discarded, never half-written (saving and
-finalising defer signals until they are done).
+finalising defer signals until they are done). Each kept episode is also finalised as soon as it is
+saved, and the dataset resumed for the next one (LeRobot's ``LeRobotDataset.resume``, as
+``lerobot-record --resume``): LeRobot keeps its parquet file open and its episode metadata buffered
+until ``finalize()``, so a kill (SIGKILL, the OOM killer, a power cut) would otherwise lose every kept
+episode; now it loses only the one being recorded.
 """
 
 from __future__ import annotations
@@ -124,6 +128,7 @@ class Recorder:
         features = dataset_features(self.robot, self.args.videos)
         self.dataset = LeRobotDataset.create(self.args.repo_id, fps=self.fps, root=root, robot_type="dobot_nova2",
                                              features=features, use_videos=self.args.videos)  # fmt: skip
+        self.root = root
         kind = "videos" if self.args.videos else "images"
         self.say(f"dataset {self.args.repo_id} at {root}: {self.fps} fps, {kind}, features {', '.join(features)}")
         self.run_dir = run_dir
@@ -181,6 +186,7 @@ class Recorder:
                 if keep:
                     self.dataset.save_episode()
                     self.saved_frames.append(frames)
+                    self._finalize(resume=len(self.saved_frames) < target)
                     n = len(self.saved_frames)
                     say(f"episode {index} saved as the dataset's episode {n - 1} ({n} of {target})")
                 else:
@@ -189,6 +195,14 @@ class Recorder:
             if ctrl_c and (not self.operator.interactive or self.operator.ask(
                     "the episode was ended with Ctrl-C; go on with the next one? [y/N] ").lower() != "y"):  # fmt: skip
                 raise KeyboardInterrupt
+
+    def _finalize(self, resume: bool) -> None:
+        """The kept episodes complete on disk (a kill loses none of them); ``resume``: open again for the next."""
+        from lerobot.datasets import LeRobotDataset
+
+        self.dataset.finalize()
+        if resume:
+            self.dataset = LeRobotDataset.resume(self.args.repo_id, root=self.root)
 
     def episode(self, index: int) -> tuple[int, str]:
         """Record one episode in drag mode; (frames added, why it ended). A signal discards it and is raised."""

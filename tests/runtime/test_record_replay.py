@@ -179,28 +179,49 @@ def test_lerobot_replay_replays_the_episode_on_a_standalone_mock(recorded, tmp_p
     assert np.linalg.norm(pin.log3(pin.exp3(actions[-1, 3:6]).T @ end.rotation)) < 0.01
 
 
-def test_sigterm_during_an_episode_leaves_a_valid_dataset_with_the_kept_episodes(tmp_path):
+@pytest.mark.parametrize(("sig", "kept"), [(signal.SIGTERM, 1), (signal.SIGKILL, 2)], ids=["SIGTERM", "SIGKILL"])
+def test_a_signal_during_an_episode_leaves_a_valid_dataset_with_the_kept_ones(tmp_path, sig, kept):
+    """SIGTERM (in the second episode): it is discarded and the dataset finalised. SIGKILL (in the third: the OOM
+    killer, a power cut): nothing runs, and the two kept episodes are on disk already, each finalised when it was
+    saved."""
     from lerobot.datasets import LeRobotDataset
 
+    from app.benches.faults import controller_children
+
     root = tmp_path / "dataset"
-    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "3", "--non-interactive",
-               "--dataset-root", str(root), "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "2",
+    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", "4", "--non-interactive",
+               "--dataset-root", str(root), "--runs-dir", str(tmp_path / "runs"), "--time-limit-s", "1",
                *TIMING_HEADROOM_ARGS]  # fmt: skip
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     lines = []
     deadline = time.monotonic() + 240
     for line in proc.stdout:
         lines.append(line)
-        if line.startswith("drag mode") and any(entry.startswith("episode 0 saved as") for entry in lines):
-            time.sleep(0.5)  # inside episode 1
-            proc.send_signal(signal.SIGTERM)
+        if line.startswith("drag mode") and any(entry.startswith(f"episode {kept - 1} saved as") for entry in lines):
+            children = controller_children(proc.pid)
+            time.sleep(0.5)  # inside the episode after the kept ones
+            proc.send_signal(sig)
             break
         assert time.monotonic() < deadline, "".join(lines)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
-    assert "episode 1 discarded: SIGTERM received" in out
+    assert proc.returncode in (128 + sig, -sig), err[-3000:]
+    if sig == signal.SIGTERM:
+        assert f"episode {kept} discarded: SIGTERM received" in out
     ds = LeRobotDataset(REPO_ID, root=root)
-    assert ds.num_episodes == 1 and ds.num_frames == 2 * FPS
+    assert ds.num_episodes == kept and ds.num_frames == kept * FPS
+    assert [int(ds[i]["episode_index"]) for i in range(0, kept * FPS, FPS)] == list(range(kept))
+    gone = time.monotonic() + 10  # the spawned children (the controller process) end with their parent
+    while any(map(running, children)) and time.monotonic() < gone:
+        time.sleep(0.05)
+    assert children and not any(map(running, children))
+
+
+def running(pid: int) -> bool:
+    """The process exists and has not exited (a zombie waiting for its new parent to reap it has)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
 
 
 def test_the_readme_recording_commands_are_this_cli_s(tmp_path):
