@@ -33,7 +33,7 @@ def _add_config_args(p: argparse.ArgumentParser, positional: bool = False) -> No
     )
 
 
-# Commands that move the arm: SIGTERM and SIGHUP end them with a controlled stop and keep the record.
+# Commands that move the arm: SIGTERM, SIGHUP and SIGTSTP end them with a controlled stop and keep the record.
 MOVING_COMMANDS = ("episode", "run", "calibrate", "bringup", "record", "replay")
 STOP_SEMANTICS = """stopping:
   Ctrl-C          ends the episode (or move) with a controlled stop: the arm brakes within its limits,
@@ -41,6 +41,8 @@ STOP_SEMANTICS = """stopping:
   Ctrl-C again    while the arm brakes: Stop() at once
   SIGTERM/SIGHUP  (systemd stop, a closed SSH session) end the run with a controlled stop, keep the
                   episode record and ask nothing; exit code 128 + the signal number
+  Ctrl-Z          (SIGTSTP) the same controlled stop, then this process suspends itself; after `fg` it
+                  exits (128 + 20): the run does not go on from a suspended stream
   If this process dies (even SIGKILL), the controller process brakes the arm and sends Stop() itself."""
 
 
@@ -585,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
 
         from app.errors import raise_stop_signal
 
-        for sig in (signal.SIGTERM, signal.SIGHUP):
+        for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGTSTP):
             signal.signal(sig, raise_stop_signal)
         # Ctrl-C is a controlled stop even where the parent ignored SIGINT (a shell's background job, where
         # Python would otherwise leave it ignored): a SIGINT sent to a moving arm is never lost.
@@ -606,6 +608,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except StopSignal as exc:
         print(f"stopped: {exc.name} received; the arm was brought to a controlled stop", file=sys.stderr)
+        if exc.name == "SIGTSTP":  # the arm is at rest and released: now suspend as Ctrl-Z asked
+            import os
+            import signal
+
+            signal.signal(signal.SIGTSTP, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTSTP)
         return 128 + exc.signum
 
 

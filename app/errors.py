@@ -18,7 +18,7 @@ class PolicyLoadError(UserError, RuntimeError):
 
 
 class StopSignal(BaseException):
-    """SIGTERM or SIGHUP while a command moves the arm: end with a controlled stop, keep the record, ask
+    """SIGTERM, SIGHUP or SIGTSTP while a command moves the arm: end with a controlled stop, keep the record, ask
     nothing. A BaseException, like KeyboardInterrupt, so that no ``except Exception`` swallows it."""
 
     def __init__(self, signum: int):

@@ -329,7 +329,7 @@ class EpisodeRunner:
                 time.sleep(0.002)
         except KeyboardInterrupt:
             loop.request_stop("operator stop (Ctrl-C)")
-        except StopSignal as exc:  # SIGTERM / SIGHUP: the same controlled stop, then the run ends
+        except StopSignal as exc:  # SIGTERM / SIGHUP / SIGTSTP: the same controlled stop, then the run ends
             loop.request_stop(f"{exc.name} received: the run was told to end")
             ended_by = exc
         except Exception as exc:  # a bug in the conductor: the arm still stops and the record says why
@@ -403,7 +403,7 @@ class EpisodeRunner:
 
 def _join_braking(loop) -> StopSignal | None:
     """Wait for the servo loop's controlled stop; a second Ctrl-C meanwhile cuts the braking short
-    (Stop() at once), SIGTERM / SIGHUP let it finish. Returns the stop signal that came, if any."""
+    (Stop() at once), SIGTERM / SIGHUP / SIGTSTP let it finish. Returns the stop signal that came, if any."""
     signalled = None
     while True:
         try:

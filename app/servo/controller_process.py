@@ -402,6 +402,9 @@ class Controller:
 def controller_main(cfg: Config, exchange_name: str, conn, parent_pid: int) -> None:
     """The controller process's entry point."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle: it asks for the stop
+    # Ctrl-Z stops the whole foreground group: frozen here, the arm would hold a stale stream. The main process
+    # brings the arm to a controlled stop through this process, then stops itself.
+    signal.signal(signal.SIGTSTP, signal.SIG_IGN)
     ex = x.Exchange.attach(exchange_name, cfg.policy.chunk_size, cfg.policy.features.action_dim)
     granted, realtime = _ask_for_realtime(cfg)
     ex["realtime"] = x.encode(realtime)

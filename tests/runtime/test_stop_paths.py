@@ -1,6 +1,7 @@
 """Stop paths judged on the wire (issue: every stop path controlled): what the mock received is the truth."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -293,6 +294,44 @@ def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_
         assert proc.returncode == 0 and "operator stop (Ctrl-C)" in record["stop_reason"]
     else:
         assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
+
+
+def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
+    """Ctrl-Z signals the whole foreground group: the controller process ignores it (frozen, it would leave the arm
+    on a stale stream), the main process brings the arm to a controlled stop, keeps the record, then suspends
+    itself; continued (`fg`), it exits with 128 + SIGTSTP."""
+    from app.benches.faults import controller_children
+
+    with MockProcess(MockSettings()) as mock_process:
+        proc = episode_process(mock_process, tmp_path)
+        try:
+            wait_streaming(mock_process, proc)
+            children = controller_children(proc.pid)
+            sent_ns = time.monotonic_ns()
+            for pid in children:  # as the terminal sends it: to the child too (not to this test's own group)
+                os.kill(pid, signal.SIGTSTP)
+            proc.send_signal(signal.SIGTSTP)
+            deadline = time.monotonic() + 30
+            while process_state(proc.pid) != "T":
+                assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+                time.sleep(0.05)
+            stops = mock_process.call("arrivals", "stop", sent_ns)
+            servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
+            snapshot = mock_process.call("snapshot", 5)
+            proc.send_signal(signal.SIGCONT)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert len(stops) >= 1 and all(t <= stops[0] for t in servoj_after) and len(servoj_after) >= 2
+    assert snapshot["speed_rad_s"] < 1e-6 and snapshot["overspeed_alarms"] == 0
+    assert proc.returncode == 128 + signal.SIGTSTP, (proc.returncode, err)
+    (record,) = [json.loads(path.read_text()) for path in tmp_path.glob("*/episode-*.json")]
+    assert record["stopped_at_rest"] and "SIGTSTP" in record["stop_reason"]
+
+
+def process_state(pid: int) -> str:
+    return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
 
 
 # ---------------------------------------------------------------- silence watched continuously
