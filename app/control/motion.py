@@ -140,20 +140,14 @@ class MotionController:
         self._last_command = q
         return q
 
-    def rebase(self, measured_velocity: np.ndarray) -> bool:
-        """After a gap in the stream, before the last command computed is sent: if the arm's measured velocity is
-        further from the plan's at the command sent before it than the acceleration limit allows in one servo
-        period (the arm slowed while it held its target), take that command back and go on from the one sent with
-        the measured velocity (:meth:`ServoStreamer.rebase`); True then, and the next :meth:`tick` computes the
-        command to send. Otherwise the plan resumes within the limits, along the path it was on: False."""
+    def rebase(self, measured_velocity: np.ndarray) -> None:
+        """The last command computed was not sent, and the stream had a gap: take it back and go on from the command
+        sent before it with the arm's measured velocity (:meth:`ServoStreamer.rebase`); the next :meth:`tick`
+        computes the command to send now."""
         if self._before_last is None:
-            return False
-        allowed = self.limits.max_acceleration_rad_s2 * self.cfg.robot.servo_period_s
-        if np.all(np.abs(self._before_last[1] - np.asarray(measured_velocity)) <= allowed):
-            return False
+            return
         self.streamer.rebase(self._before_last, measured_velocity)
         self._last_command, self._before_last = self._command_before_last, None
-        return True
 
 
 def move_to_joints(

@@ -12,14 +12,12 @@ the baseline the process is measured against (:mod:`app.benches.servo`).
 
 A tick later than 1.5 servo periods after the previous one is an overrun: counted, the missed
 ticks skipped (never sent as a burst), and more than ``controller.max_consecutive_overruns`` in a
-row is a fault. The plan is never resumed across such a gap as if nothing happened: the action
-clock moves with the gap (no action started early to catch up), and if the arm slowed while it held
-its last target (its measured velocity further from the plan's than one servo period of the
-acceleration limit: the next command would lunge), the command computed before the gap is taken
-back and the stream goes on from the last command sent with the measured velocity. A gap longer
-than ``controller.max_gap_s`` (measured on CLOCK_BOOTTIME, which also counts a machine suspend that
-CLOCK_MONOTONIC leaves out) ends the episode with Stop() where the arm is: its state is no longer
-known well enough to brake along a plan.
+row is a fault. The plan is never resumed across such a gap as if nothing happened (the arm held
+its last target meanwhile; the next command would lunge to catch up): the command computed before
+it is taken back, the stream goes on from the last command sent with the arm's measured velocity,
+and the action clock moves with the gap. A gap longer than ``controller.max_gap_s`` (measured on
+CLOCK_BOOTTIME, which also counts a machine suspend that CLOCK_MONOTONIC leaves out) ends the
+episode with Stop() where the arm is: its state is no longer known well enough to brake along a plan.
 """
 
 from __future__ import annotations
@@ -323,9 +321,9 @@ class ServoLoop:
             self._stop_in_place = True
             raise Fault(f"servo loop stalled {gap_ns / 1e9:.3f} s between two ServoJ (limit controller.max_gap_s "
                         f"{limit} s): Stop() where the arm is")  # fmt: skip
-        if self.motion.rebase(state.qd_rad_s):
-            self._pending = self.motion.tick()
-            self.rebases += 1
+        self.motion.rebase(state.qd_rad_s)
+        self._pending = self.motion.tick()
+        self.rebases += 1
         return gap_ns - int(round(self.period_s * 1e9))
 
     def _count_overrun(self, now_ns: int, consecutive: int) -> int:
