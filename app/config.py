@@ -203,10 +203,6 @@ class ControllerConfig:
     # A policy chunk whose observation is older than this when its first action would start is refused (a
     # controlled stop): the world it was computed for is gone. Above any chunk time measured on these machines.
     max_chunk_age_s: float = field(default=1.0, metadata=_check(0.05, 10.0))
-    # A servo tick later than this after the previous one (measured on CLOCK_BOOTTIME, which counts a suspend):
-    # the arm's state is no longer known well enough to brake along a plan, so Stop() where it is. A shorter gap
-    # (over 1.5 servo periods) re-bases the stream on the arm's measured motion instead of catching up.
-    max_gap_s: float = field(default=0.1, metadata=_check(0.02, 1.0))
 
 
 @dataclass(frozen=True)

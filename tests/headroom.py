@@ -15,7 +15,6 @@ TIMING_HEADROOM = [
     "safety.feedback_stale_s=1.0",  # sim: 0.2 s
     "robot.servoj_reply_timeout_s=0.5",  # sim: 0.2 s
     "safety.max_queue_lag=16",  # base: 8 ServoJ (a starved mock child lags its queue)
-    "controller.max_gap_s=0.5",  # base: 0.1 s (a longer gap between two ServoJ: Stop() where the arm is)
 ]
 
 TIMING_HEADROOM_ARGS = [arg for setting in TIMING_HEADROOM for arg in ("--set", setting)]  # for a CLI command

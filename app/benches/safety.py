@@ -214,43 +214,6 @@ def quick_stop_bound_holds(velocity_fraction: list, acceleration_fraction: list,
     assert np.all(travelled <= stop.quick_travel + TOLERANCE), (travelled, stop.quick_travel)
 
 
-def a_rebased_stream_holds_its_limits(targets: list, rebase_at: int, velocity_fraction: list, start: list,
-                                      scale: float) -> None:  # fmt: skip
-    """A gap after any tick of any target stream: the last command computed is taken back and the stream re-based
-    on the command before it with any measured velocity within the limits (ServoStreamer.rebase). From that state
-    (no acceleration), every command after it keeps the scaled velocity, acceleration, jerk and joint limits, and
-    holding ends at rest."""
-    s = setup(scale)
-    streamer = make_streamer(s.cfg, s.limits)
-    streamer.reset(np.clip(np.array(start), s.limits.lower_rad, s.limits.upper_rad))
-    steps = round(1.0 / s.cfg.policy.action_rate_hz / s.cfg.robot.servo_period_s)
-    ticks, saved = 0, streamer.save_state()
-    for i, t in enumerate(targets):
-        following = targets[i + 1] if i + 1 < len(targets) else None
-        if t is None:
-            streamer.hold()
-        else:
-            streamer.set_target(t, following)
-        for _ in range(steps):
-            saved = streamer.save_state()
-            streamer.step()
-            ticks += 1
-            if ticks == rebase_at:
-                break
-        if ticks == rebase_at:
-            break
-    velocity = np.array(velocity_fraction) * s.limits.max_velocity_rad_s
-    streamer.rebase(saved, velocity)
-    period = s.cfg.robot.servo_period_s
-    sent = np.array(saved[0])
-    commands = [sent - 2 * velocity * period, sent - velocity * period, sent]  # the arm's motion into the gap
-    for t in targets[len(targets) // 2 :]:
-        if t is not None:
-            streamer.set_target(t)
-        commands.extend(streamer.step() for _ in range(steps))
-    hold_to_rest_within_limits(s, streamer, commands)
-
-
 PROPERTIES = {
     "checker passes only safe commands": (
         checker_passes_only_safe_commands,
@@ -266,10 +229,6 @@ PROPERTIES = {
         braking_margin_keeps_the_arm_inside,
         (st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.05, 0.45),
          st.lists(st.floats(0.02, 0.15), min_size=3, max_size=3))),
-    "a re-based stream holds its limits": (
-        a_rebased_stream_holds_its_limits,
-        (st.lists(target, min_size=1, max_size=8), st.integers(1, 40), st.lists(st.floats(-1, 1), min_size=6,
-         max_size=6), st.lists(st.floats(-2.5, 2.5), min_size=6, max_size=6))),
     "quick stop bound holds": (
         quick_stop_bound_holds,
         (st.lists(st.floats(-1, 1), min_size=6, max_size=6), st.lists(st.floats(-1, 1), min_size=6, max_size=6))),

@@ -40,17 +40,15 @@ def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0
     )
 
 
-def checked_step(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray | None,
-                 saved: tuple | None = None) -> np.ndarray:  # fmt: skip
+def checked_step(streamer: ServoStreamer, safety: SafetyChecker, previous: np.ndarray | None) -> np.ndarray:
     """The streamer's next command, checked, and with it the stop that could follow it. A command that fails
     a check, or whose stop would take the tool out of the box or a link down to the table, is taken back:
     the streamer brakes from where it was (the state of the command last sent, whose stop was checked when
     it was computed) and SafetyViolation says why. While braking, the tool-speed check is left out: a
     jerk-limited stop may still gain a little tool speed before it slows, and cutting it short for that
-    would end in Stop() at full speed. ``saved``: the streamer's :meth:`~ServoStreamer.save_state` now, if the
-    caller keeps it."""
+    would end in Stop() at full speed."""
     braking = streamer.holding
-    saved = saved or streamer.save_state()
+    saved = streamer.save_state()
     try:
         q = streamer.step()
         safety.check(q, previous, braking=braking)
@@ -76,8 +74,6 @@ class MotionController:
             p.action_representation, p.features.action_layout, p.action_frame, self.kinematics
         )
         self._last_command: np.ndarray | None = None
-        self._before_last: tuple | None = None  # the streamer's state before the last command was computed
-        self._command_before_last: np.ndarray | None = None
 
     def reset(self, q_measured: np.ndarray) -> None:
         self.streamer.reset(q_measured)
@@ -134,20 +130,9 @@ class MotionController:
 
     def tick(self) -> np.ndarray:
         """The next joint command, safety-checked; raises SafetyViolation instead of returning a bad one."""
-        saved = self.streamer.save_state()
-        q = checked_step(self.streamer, self.safety, self._last_command, saved)
-        self._before_last, self._command_before_last = saved, self._last_command
+        q = checked_step(self.streamer, self.safety, self._last_command)
         self._last_command = q
         return q
-
-    def rebase(self, measured_velocity: np.ndarray) -> None:
-        """The last command computed was not sent, and the stream had a gap: take it back and go on from the command
-        sent before it with the arm's measured velocity (:meth:`ServoStreamer.rebase`); the next :meth:`tick`
-        computes the command to send now."""
-        if self._before_last is None:
-            return
-        self.streamer.rebase(self._before_last, measured_velocity)
-        self._last_command, self._before_last = self._command_before_last, None
 
 
 def move_to_joints(

@@ -307,25 +307,6 @@ class ServoStreamer:
         inp.current_position, inp.current_velocity, inp.current_acceleration, self._segment_steps = state
         self._hold()
 
-    def rebase(self, state: tuple, velocity: np.ndarray) -> None:
-        """After a gap in the stream: go on from ``state`` (:meth:`save_state`'s, at the command last sent) with the
-        arm's measured ``velocity`` and no acceleration, not from where the plan expected to be. The segment being
-        followed keeps the time it had left (its end moved with the gap), so the arm resumes its pace within the
-        limits instead of catching up; a plan that no longer fits the joint limits from there brakes instead."""
-        inp = self._inp
-        inp.current_position, _, _, self._segment_steps = state
-        inp.current_velocity = np.clip(np.asarray(velocity, dtype=float), -self.max_velocity, self.max_velocity)
-        inp.current_acceleration = np.zeros(DOFS)
-        if self._holding or self._passing:
-            return  # the velocity interface goes on towards its target velocity from the new state
-        remaining = self._segment_s - self._segment_steps * self.servo_period_s
-        inp.minimum_duration = max(remaining, self.servo_period_s)
-        plan = self._plan()
-        if plan is None or not self._extrema_within(plan, self.lower, self.upper):
-            self._hold()
-        else:
-            self._plan_end_s = self._segment_steps * self.servo_period_s + plan.duration
-
     def braking(self) -> BrakingStop | None:
         """The stop that would start from the current state, within the stream's limits (None when already at
         rest). Valid until the next call: it reuses one Ruckig input and trajectory."""

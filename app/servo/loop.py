@@ -12,12 +12,7 @@ the baseline the process is measured against (:mod:`app.benches.servo`).
 
 A tick later than 1.5 servo periods after the previous one is an overrun: counted, the missed
 ticks skipped (never sent as a burst), and more than ``controller.max_consecutive_overruns`` in a
-row is a fault. The plan is never resumed across such a gap as if nothing happened (the arm held
-its last target meanwhile; the next command would lunge to catch up): the command computed before
-it is taken back, the stream goes on from the last command sent with the arm's measured velocity,
-and the action clock moves with the gap. A gap longer than ``controller.max_gap_s`` (measured on
-CLOCK_BOOTTIME, which also counts a machine suspend that CLOCK_MONOTONIC leaves out) ends the
-episode with Stop() where the arm is: its state is no longer known well enough to brake along a plan.
+row is a fault.
 """
 
 from __future__ import annotations
@@ -117,7 +112,6 @@ class ServoLoop:
         self.stopped_at_rest = False
         self.overruns = 0
         self.longest_overrun_run = 0
-        self.rebases = 0  # gaps the stream was re-based across
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
         self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
         self.heartbeat = None  # called while the controlled stop waits (the controller process's liveness)
@@ -313,19 +307,6 @@ class ServoLoop:
         r = self.cfg.robot
         self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
 
-    def _after_gap(self, gap_ns: int, state) -> int:
-        """A send interval of ``gap_ns`` (over 1.5 servo periods): re-base the stream (see the module's docstring)
-        and return how far the action clock moves; over ``controller.max_gap_s``: Stop() where the arm is."""
-        limit = self.cfg.controller.max_gap_s
-        if gap_ns > limit * 1e9:
-            self._stop_in_place = True
-            raise Fault(f"servo loop stalled {gap_ns / 1e9:.3f} s between two ServoJ (limit controller.max_gap_s "
-                        f"{limit} s): Stop() where the arm is")  # fmt: skip
-        self.motion.rebase(state.qd_rad_s)
-        self._pending = self.motion.tick()
-        self.rebases += 1
-        return gap_ns - int(round(self.period_s * 1e9))
-
     def _count_overrun(self, now_ns: int, consecutive: int) -> int:
         """Consecutive overruns after the tick at ``now_ns``; raises when there are too many in a row."""
         if not self.tick_ns or now_ns - self.tick_ns[-1] <= OVERRUN_PERIODS * self.period_s * 1e9:
@@ -353,13 +334,8 @@ class ServoLoop:
             period_ns = int(round(self.period_s * 1e9))
             next_tick_ns = time.monotonic_ns()  # this tick's scheduled time (integer ns: no drift against T_act)
             consecutive_overruns = 0
-            gap_limit_ns = OVERRUN_PERIODS * period_ns
-            last_boot_ns = None
             while True:
                 now_ns = time.monotonic_ns()
-                boot_ns = time.clock_gettime_ns(time.CLOCK_BOOTTIME)
-                gap_ns = 0 if last_boot_ns is None else boot_ns - last_boot_ns
-                last_boot_ns = boot_ns
                 consecutive_overruns = self._count_overrun(now_ns, consecutive_overruns)
                 self.tick_ns.append(now_ns)
                 if self.poll_stop is not None:
@@ -371,10 +347,6 @@ class ServoLoop:
                     break
                 state = self._check_watchdogs()
                 self._check_released_targets()
-                if gap_ns > gap_limit_ns:
-                    shift_ns = self._after_gap(gap_ns, state)
-                    if not waited:  # the action executing keeps the time it had left
-                        next_action_ns += shift_ns
                 sent, self._pending = self._pending, None
                 self._send(sent)
                 self._last_sent = sent

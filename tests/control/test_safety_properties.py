@@ -15,8 +15,7 @@ from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
                                                 ("streamer holds its limits", 60),
                                                 ("hand-over holds the limits", 60),
                                                 ("braking margin keeps the arm inside", 15),
-                                                ("quick stop bound holds", 300),
-                                                ("a re-based stream holds its limits", 60)])  # fmt: skip
+                                                ("quick stop bound holds", 300)])  # fmt: skip
 def test_safety_property(name, examples):
     hypothesis_test(name, examples)()
 

@@ -230,82 +230,6 @@ def test_a_chunk_whose_observation_is_too_old_is_refused_before_its_first_action
         arm.close()
 
 
-def sweep_with_a_stall(controller, stall_s: float, cfg=None):
-    """A ServoLoop on ``controller`` moving the tool along base y at 0.15 m/s, chunk after chunk; after 0.8 s the
-    loop's thread stalls ``stall_s`` between two ServoJ (after one tick's command went out). Returns the loop, the
-    (tick time, measured state) of every tick, and when the stall ended."""
-    from app.benches.control import ReleasedChunk
-    from app.control.motion import MotionController
-    from app.servo.loop import ServoLoop
-
-    cfg = cfg or sim_cfg()
-    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
-    arm.connect()
-    arm.enable()
-    try:
-        deadline = time.monotonic() + 2.0
-        while not arm.state().enabled and time.monotonic() < deadline:
-            time.sleep(0.01)
-        loop = ServoLoop(cfg, arm, MotionController(cfg))
-        start_q, started = arm.state().q_rad, time.monotonic()
-        states, stall = [], {"end": None}
-
-        def after_tick(now_ns, state, _q):
-            states.append((now_ns, state))
-            if stall["end"] is None and time.monotonic() - started > 0.8:
-                time.sleep(stall_s)
-                stall["end"] = time.monotonic_ns()
-
-        loop.after_tick = after_tick
-        thread = threading.Thread(target=loop.run, daemon=True)
-        thread.start()
-        period, dim, first, chunk_id = 1.0 / cfg.policy.action_rate_hz, cfg.policy.features.action_dim, 0, 0
-        while thread.is_alive() and time.monotonic() - started < 1.8:
-            if loop.need_chunk.is_set():
-                chunk_id += 1
-                actions = np.zeros((cfg.policy.chunk_size, dim))
-                actions[:, 1] = 0.15 * period * np.arange(first + 1, first + 1 + cfg.policy.chunk_size)
-                loop.offer_chunk(ReleasedChunk(chunk_id, actions, 2), start_q, time.monotonic_ns())
-                first += cfg.policy.executed_actions
-                while loop.need_chunk.is_set() and thread.is_alive():
-                    time.sleep(0.0005)
-            time.sleep(0.001)
-        loop.request_stop("test over")
-        assert loop.finished.wait(5.0)
-        return loop, states, stall["end"]
-    finally:
-        arm.close()
-
-
-def test_a_gap_between_two_servoj_rebases_the_stream_on_the_measured_motion_never_a_lunge(controller):
-    """40 ms without a ServoJ (a stalled controller process, under controller.max_gap_s): the arm held its last
-    target meanwhile. The commands after it start from the arm's measured speed within the acceleration limit, and
-    the actions keep their pace (none started to catch up)."""
-    cfg = sim_cfg()
-    loop, states, stall_end_ns = sweep_with_a_stall(controller, 0.04, cfg)
-    assert not loop.faulted and loop.rebases >= 1, loop.stop_reason
-    ticks, commands = np.array(loop.tick_ns), np.array(loop.tick_q_command)
-    after = int(np.searchsorted(ticks, stall_end_ns))  # the first tick after the gap
-    period = cfg.robot.servo_period_s
-    before_speed = np.abs(commands[after - 2] - commands[after - 3]).max() / period
-    assert before_speed > 0.15  # moving before the gap
-    measured = {t: state for t, state in states}[ticks[after]].qd_rad_s
-    acceleration = np.asarray(cfg.robot.max_acceleration_rad_s2) * cfg.safety.speed_scale
-    for k in range(5):
-        step_speed = np.abs(commands[after + k] - commands[after + k - 1]) / period
-        allowed = np.abs(measured) + acceleration * (k + 1) * period * 1.05 + 1e-3
-        assert np.all(step_speed <= allowed), (k, step_speed, allowed)
-    starts = np.array([a.start_ns for a in loop.executed if a.start_ns >= stall_end_ns])
-    assert len(starts) >= 2 and np.diff(starts).min() >= (1.0 / cfg.policy.action_rate_hz - 1.5 * period) * 1e9
-
-
-def test_a_gap_longer_than_max_gap_ends_in_stop_where_the_arm_is(controller):
-    loop, _, stall_end_ns = sweep_with_a_stall(controller, 0.15)
-    assert loop.faulted and "servo loop stalled 0.1" in loop.stop_reason, loop.stop_reason
-    assert "controller.max_gap_s 0.1 s): Stop() where the arm is" in loop.stop_reason
-    assert not controller.arrivals("servoj", stall_end_ns) and controller.arrivals("stop", stall_end_ns)
-
-
 def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
     lower, upper = np.full(6, -1.0), np.full(6, 1.0)
     s = ServoStreamer(lower, upper, np.full(6, 1.57), np.full(6, 4.0), np.full(6, 40.0), 0.008, 0.05)
@@ -321,19 +245,10 @@ def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
 # ---------------------------------------------------------------- signals to the main process
 
 
-# A session leader that starts the command in a process group of its own, as a job-control shell does: the group
-# is not orphaned (its parent is in another group of the same session), so the kernel lets SIGTSTP stop it.
-JOB_SHELL = [sys.executable, "-c", "import os, subprocess, sys; os.setsid(); "
-             "job = subprocess.Popen(sys.argv[1:], process_group=0); print(job.pid, flush=True); "
-             "sys.exit(job.wait())"]  # fmt: skip
-
-
-def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False, job_shell=False):
-    """``sigint_ignored``: started as a shell's background job is, with SIGINT ignored (inherited through exec);
-    ``job_shell``: started by :data:`JOB_SHELL`, whose first output line is the command's pid."""
+def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False):
+    """``sigint_ignored``: started as a shell's background job is, with SIGINT ignored (inherited through exec)."""
     ignore = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
               "os.execv(sys.argv[1], sys.argv[1:])"] if sigint_ignored else []  # fmt: skip
-    ignore = JOB_SHELL if job_shell else ignore
     args = [*ignore, NOVA_UAD, "episode", "--config", str(CONFIG_DIR / "sim.yaml"), "--sleeping-policy", "--seconds",
             str(seconds), "--runs-dir", str(tmp_path), "--set", f"robot.dashboard_port={mock_process.dashboard_port}",
             "--set", f"robot.feedback_port={mock_process.feedback_port}", "--set", "uad.num_urgent=2",
@@ -385,21 +300,25 @@ def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
     """Ctrl-Z signals the whole foreground group: the controller process ignores it (frozen, it would leave the arm
     on a stale stream), the main process brings the arm to a controlled stop, keeps the record, then suspends
     itself; continued (`fg`), it exits with 128 + SIGTSTP."""
+    from app.benches.faults import controller_children
+
     with MockProcess(MockSettings()) as mock_process:
-        proc = episode_process(mock_process, tmp_path, job_shell=True)
+        proc = episode_process(mock_process, tmp_path)
         try:
-            app = int(proc.stdout.readline())
             wait_streaming(mock_process, proc)
+            children = controller_children(proc.pid)
             sent_ns = time.monotonic_ns()
-            os.killpg(app, signal.SIGTSTP)  # Ctrl-Z: to the job's whole group, the controller process with it
+            for pid in children:  # as the terminal sends it: to the child too (not to this test's own group)
+                os.kill(pid, signal.SIGTSTP)
+            proc.send_signal(signal.SIGTSTP)
             deadline = time.monotonic() + 30
-            while process_state(app) != "T":
+            while process_state(proc.pid) != "T":
                 assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
                 time.sleep(0.05)
             stops = mock_process.call("arrivals", "stop", sent_ns)
             servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
             snapshot = mock_process.call("snapshot", 5)
-            os.killpg(app, signal.SIGCONT)  # fg
+            proc.send_signal(signal.SIGCONT)
             out, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
