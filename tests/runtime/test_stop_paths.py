@@ -1,5 +1,6 @@
 """Stop paths judged on the wire (issue: every stop path controlled): what the mock received is the truth."""
 
+import contextlib
 import json
 import os
 import signal
@@ -173,11 +174,9 @@ class _BadReplyArm:
         return self._arm.servo_j(*args)
 
 
-def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(controller):
-    from app.control.motion import MotionController
-    from app.servo.loop import ServoLoop
-
-    cfg = sim_cfg()
+@contextlib.contextmanager
+def enabled_arm(controller):
+    """A NovaArm connected to ``controller`` and enabled (the mock reports it within 2 s); closed afterwards."""
     arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
     arm.connect()
     arm.enable()
@@ -185,6 +184,17 @@ def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(contr
         deadline = time.monotonic() + 2.0
         while not arm.state().enabled and time.monotonic() < deadline:
             time.sleep(0.01)
+        yield arm
+    finally:
+        arm.close()
+
+
+def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(controller):
+    from app.control.motion import MotionController
+    from app.servo.loop import ServoLoop
+
+    cfg = sim_cfg()
+    with enabled_arm(controller) as arm:
         wrapped = _BadReplyArm(arm)
         loop = ServoLoop(cfg, wrapped, MotionController(cfg))
         threading.Thread(target=loop.run, daemon=True).start()
@@ -194,8 +204,6 @@ def test_an_unexpected_error_while_braking_still_ends_in_stop_and_finished(contr
         assert loop.finished.wait(5.0)
         assert "braking ended early: ProtocolError" in loop.stop_reason
         assert controller.commands_received[-1] == "Stop()"
-    finally:
-        arm.close()
 
 
 @pytest.mark.parametrize("age_s", [0.0, 1.5])
@@ -205,13 +213,7 @@ def test_a_chunk_whose_observation_is_too_old_is_refused_before_its_first_action
     from app.servo.loop import ServoLoop
 
     cfg = sim_cfg()
-    arm = NovaArm(robot_cfg(controller), stale_after_s=0.3)
-    arm.connect()
-    arm.enable()
-    try:
-        deadline = time.monotonic() + 2.0
-        while not arm.state().enabled and time.monotonic() < deadline:
-            time.sleep(0.01)
+    with enabled_arm(controller) as arm:
         loop = ServoLoop(cfg, arm, MotionController(cfg))
         threading.Thread(target=loop.run, daemon=True).start()
         path = CirclePath(cfg)
@@ -220,14 +222,12 @@ def test_a_chunk_whose_observation_is_too_old_is_refused_before_its_first_action
         time.sleep(0.3)
         loop.request_stop("test over")
         assert loop.finished.wait(5.0)
-        if age_s:
-            assert loop.faulted and "chunk 1: its observation is 1.5" in loop.stop_reason, loop.stop_reason
-            assert "controller.max_chunk_age_s 1.0 s" in loop.stop_reason and not loop.executed
-        else:
-            assert not loop.faulted and len(loop.executed) >= 3, loop.stop_reason
-        assert controller.commands_received[-1] == "Stop()"
-    finally:
-        arm.close()
+    if age_s:
+        assert loop.faulted and "chunk 1: its observation is 1.5" in loop.stop_reason, loop.stop_reason
+        assert "controller.max_chunk_age_s 1.0 s" in loop.stop_reason and not loop.executed
+    else:
+        assert not loop.faulted and len(loop.executed) >= 3, loop.stop_reason
+    assert controller.commands_received[-1] == "Stop()"
 
 
 def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
