@@ -245,8 +245,11 @@ def test_a_target_the_streamer_cannot_plan_is_refused_not_executed():
 # ---------------------------------------------------------------- signals to the main process
 
 
-def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False):
-    """``sigint_ignored``: started as a shell's background job is, with SIGINT ignored (inherited through exec)."""
+def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False, own_group=False):
+    """``sigint_ignored``: started as a shell's background job is, with SIGINT ignored (inherited through exec).
+    ``own_group``: in a process group of its own, as a shell's job is; its parent (this test) is in another group
+    of the same session, so the group is never orphaned, where the kernel would discard SIGTSTP (as it does for
+    the test's own group once whatever started the suite has exited)."""
     ignore = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
               "os.execv(sys.argv[1], sys.argv[1:])"] if sigint_ignored else []  # fmt: skip
     args = [*ignore, NOVA_UAD, "episode", "--config", str(CONFIG_DIR / "sim.yaml"), "--sleeping-policy", "--seconds",
@@ -254,7 +257,8 @@ def episode_process(mock_process, tmp_path, seconds=30, sigint_ignored=False):
             "--set", f"robot.feedback_port={mock_process.feedback_port}", "--set", "uad.num_urgent=2",
             "--set", "safety.feedback_stale_s=0.3", "--set", "safety.camera_stale_s=1.0",
             "--set", "controller.stall_periods=10", *TIMING_HEADROOM_ARGS]  # fmt: skip
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            process_group=0 if own_group else None)  # fmt: skip
 
 
 def wait_streaming(mock_process, proc, servoj=150):
@@ -303,7 +307,7 @@ def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
     from app.benches.faults import controller_children
 
     with MockProcess(MockSettings()) as mock_process:
-        proc = episode_process(mock_process, tmp_path)
+        proc = episode_process(mock_process, tmp_path, own_group=True)
         try:
             wait_streaming(mock_process, proc)
             children = controller_children(proc.pid)
