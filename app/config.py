@@ -169,6 +169,9 @@ class SafetyConfig:
     workspace_box_m: tuple[Vec3, Vec3] = ((-0.7, -0.7, 0.0), (0.7, 0.7, 1.0))
     joint_limit_margin_rad: float = field(default=0.05, metadata=_check(0.0, 0.5))
     max_tool_speed_m_s: float = field(default=0.5, metadata=_check(0.0, 2.0, lo_open=True))
+    # The streamer time-scales every planned segment to keep the tool at or below this fraction of
+    # max_tool_speed_m_s; the checker still fails a command above the limit itself.
+    tool_speed_planning_margin: float = field(default=0.9, metadata=_check(0.0, 1.0, lo_open=True))
     feedback_stale_s: float = field(default=0.024, metadata=_check(0.0, 5.0, lo_open=True))
     inference_stall_s: float = field(default=2.0, metadata=_check(0.0, 60.0, lo_open=True))
     camera_stale_s: float = field(default=0.5, metadata=_check(0.0, 10.0, lo_open=True))

@@ -95,6 +95,7 @@ safety:
   workspace_box_m: [[-0.7, -0.7, 0.0], [0.7, 0.7, 1.0]]  # tool position box [[xmin,ymin,zmin],[xmax,ymax,zmax]]
   joint_limit_margin_rad: 0.05 # commands stay this far inside the joint limits
   max_tool_speed_m_s: 0.5
+  tool_speed_planning_margin: 0.9  # the streamer plans every segment at or below this fraction of the tool-speed limit
   feedback_stale_s: 0.024      # no valid feedback packet for this long: controlled stop (3 periods)
   inference_stall_s: 2.0       # a chunk not done in this long: controlled stop
   camera_stale_s: 0.5          # a camera without a new frame for this long: controlled stop

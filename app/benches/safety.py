@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory
@@ -22,7 +22,7 @@ from app.config import CONFIG_DIR, Config, load_config
 from app.control.kinematics import IKError, Nova2Kinematics
 from app.control.motion import MotionController, make_streamer
 from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
-from app.control.streamer import BrakingStop
+from app.control.streamer import BEST_EFFORT_SLACK, BrakingStop
 
 TOLERANCE = 1e-6  # rounding of sampled positions and finite differences
 BRAKE_TICKS = 1000  # 8 s: far more than any stop within the limits needs
@@ -114,7 +114,7 @@ def streamer_holds_its_limits(targets: list, start: list, scale: float) -> None:
     """Any sequence of targets (missing, out of range, non-finite, huge jumps) is streamed within the scaled
     velocity, acceleration, jerk and joint limits, and holding ends at rest."""
     s = setup(scale)
-    streamer = make_streamer(s.cfg, s.limits)
+    streamer = make_streamer(s.cfg, s.limits, s.kinematics)
     streamer.reset(np.clip(np.array(start), s.limits.lower_rad, s.limits.upper_rad))
     steps = round(1.0 / s.cfg.policy.action_rate_hz / s.cfg.robot.servo_period_s)
     commands = [streamer.position]
@@ -133,7 +133,7 @@ def hand_over_holds_the_limits(segments: list, start: list, scale: float) -> Non
     range, far away, non-finite) after a random number of ticks, or never: kept or re-planned, the scaled
     limits hold and holding ends at rest."""
     s = setup(scale)
-    streamer = make_streamer(s.cfg, s.limits)
+    streamer = make_streamer(s.cfg, s.limits, s.kinematics)
     streamer.reset(np.clip(np.array(start), s.limits.lower_rad, s.limits.upper_rad))
     steps = round(1.0 / s.cfg.policy.action_rate_hz / s.cfg.robot.servo_period_s)
     commands = [streamer.position]
@@ -192,11 +192,80 @@ def braking_margin_keeps_the_arm_inside(direction: list, speed: float, half_size
         assert inside(s, q, limits), f"{np.round(s.kinematics.fk(q).translation, 4)} outside {box}"
 
 
+def distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Each point's distance to the polyline ``path`` (consecutive tool positions)."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    length2 = np.maximum((ab * ab).sum(axis=1), 1e-18)
+    t = np.clip(((points[:, None, :] - a) * ab).sum(axis=2) / length2, 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None, :] - nearest, axis=2).min(axis=1)
+
+
+def chunked_paces_stay_below_the_planning_margin(chunks: list, start_offset: list, scale: float) -> None:
+    """Chunks of chunk-relative actions moving the tool on a line (random direction, pace up to the planning
+    limit, length), each after a random inference wait, streamed as the servo loop does: no tick that is not
+    braking moves the tool faster than the planning margin of the tool-speed limit (within the streamer's
+    BEST_EFFORT_SLACK), nothing is refused or
+    stopped, and the arm comes to rest within 1 mm of the last target of every chunk that no newer chunk took
+    it off. (Targets passed on the way are not checked: an arm that lags a chunk started from rest re-plans
+    to the newest target and bends off the line by millimetres, as it did before the tool-speed planning.)"""
+    s = setup(scale)
+    cfg = s.cfg
+    period, action_period = cfg.robot.servo_period_s, 1.0 / cfg.policy.action_rate_hz
+    planned = cfg.safety.tool_speed_planning_margin * s.limits.max_tool_speed_m_s
+    start = np.clip(s.home + np.array(start_offset), s.limits.lower_rad, s.limits.upper_rad)
+    motion = MotionController(cfg, s.kinematics)
+    motion.reset(start)
+    sent, braking, must_reach = [start], [], []
+    for direction, pace_fraction, length, wait_s in chunks:
+        d = np.array(direction)
+        d *= pace_fraction * planned * action_period / np.linalg.norm(d)  # the tool's step per action
+        reference = motion.last_command
+        motion.start_chunk(reference)
+        origin = s.kinematics.fk(reference).translation
+        actions = [np.concatenate([d * (i + 1), np.zeros(3), [0.5]]) for i in range(length)]
+        targets = origin + np.array([a[:3] for a in actions])
+        # far from the box's faces: the braking margin's stops are another property's
+        assume(np.all(targets >= s.limits.workspace_min_m + 0.1) and np.all(targets <= s.limits.workspace_max_m - 0.1))
+        tick_time, next_action = 0.0, 0.0
+        for i, action in enumerate(actions):
+            following = actions[i + 1] if i + 1 < len(actions) else None
+            try:
+                motion.push_action(action, following)
+            except IKError:
+                assume(False)  # out of reach from here: not what this property is about
+            next_action += action_period
+            while tick_time < next_action - 1e-9:
+                braking.append(motion.streamer.holding)
+                sent.append(motion.tick())
+                tick_time += period
+        if wait_s is None or (direction, pace_fraction, length, wait_s) == chunks[-1]:
+            wait_s = None  # until at rest: the last chunk's too; nothing takes the arm off its last target
+            must_reach.append(targets[-1])
+        waited, longest = 0.0, BRAKE_TICKS * period if wait_s is None else wait_s
+        while waited < longest and not (wait_s is None and motion.streamer.at_rest):
+            motion.await_action()  # the servo loop's wait for the next action
+            braking.append(motion.streamer.holding)
+            sent.append(motion.tick())
+            waited += period
+    assert motion.streamer.at_rest
+    tool = np.array([s.kinematics.tool_position(q) for q in sent])
+    speeds = np.linalg.norm(np.diff(tool, axis=0), axis=1) / period
+    planned_ticks = ~np.array(braking, dtype=bool)
+    if planned_ticks.any():
+        # at most BEST_EFFORT_SLACK over the margin, where the streamer finds no plan below it (see there)
+        assert speeds[planned_ticks].max() <= planned * BEST_EFFORT_SLACK * (1 + TOLERANCE), (speeds.max(), planned)
+    if must_reach:
+        missed = distance_to_path(np.array(must_reach), tool)
+        assert missed.max() <= 1e-3, missed.max()
+
+
 def quick_stop_bound_holds(velocity_fraction: list, acceleration_fraction: list, scale: float) -> None:
     """From any speed and acceleration within the limits, the braking margin's quick bound (no Ruckig) is
     no shorter than Ruckig's stop to rest, and no joint travels further while stopping than it says."""
     s = setup(scale)
-    streamer = make_streamer(s.cfg, s.limits)
+    streamer = make_streamer(s.cfg, s.limits, s.kinematics)
     v = np.array(velocity_fraction) * s.limits.max_velocity_rad_s
     a = np.array(acceleration_fraction) * s.limits.max_acceleration_rad_s2
     stop = BrakingStop(streamer, s.home, v, a)
@@ -214,6 +283,8 @@ def quick_stop_bound_holds(velocity_fraction: list, acceleration_fraction: list,
     assert np.all(travelled <= stop.quick_travel + TOLERANCE), (travelled, stop.quick_travel)
 
 
+DIRECTION = st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda d: np.linalg.norm(d) > 0.1)
+INFERENCE_WAIT = st.sampled_from([0.0, 0.05, 0.1, 0.2, None])  # s; None: until the arm is at rest
 PROPERTIES = {
     "checker passes only safe commands": (
         checker_passes_only_safe_commands,
@@ -229,11 +300,17 @@ PROPERTIES = {
         braking_margin_keeps_the_arm_inside,
         (st.lists(st.floats(-1, 1), min_size=3, max_size=3), st.floats(0.05, 0.45),
          st.lists(st.floats(0.02, 0.15), min_size=3, max_size=3))),
+    "chunked paces stay below the planning margin": (
+        chunked_paces_stay_below_the_planning_margin,
+        (st.lists(st.tuples(DIRECTION, st.floats(0.1, 1), st.integers(1, 10), INFERENCE_WAIT), min_size=1, max_size=4),
+         st.lists(st.floats(-0.2, 0.2), min_size=6, max_size=6))),
     "quick stop bound holds": (
         quick_stop_bound_holds,
         (st.lists(st.floats(-1, 1), min_size=6, max_size=6), st.lists(st.floats(-1, 1), min_size=6, max_size=6))),
 }  # fmt: skip
 SCALES = st.sampled_from([1.0, 0.5, 0.25])
+# These stream seconds of motion per example: `bench safety --margin-examples` sets how many.
+STREAMING_PROPERTIES = ("braking margin keeps the arm inside", "chunked paces stay below the planning margin")
 
 
 def hypothesis_test(name: str, examples: int):
@@ -259,7 +336,7 @@ def _run_all(examples: int, margin_examples: int, out) -> int:
     failed = 0
     out(f"{'property':40s} {'examples':>9s} {'seconds':>8s}  result")
     for name in PROPERTIES:
-        n = margin_examples if name.startswith("braking") else examples
+        n = margin_examples if name in STREAMING_PROPERTIES else examples
         start = time.monotonic()
         try:
             hypothesis_test(name, n)()

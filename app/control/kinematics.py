@@ -61,6 +61,11 @@ class Nova2Kinematics:
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
         return self.data.oMf[self.tool_frame].copy()
 
+    def tool_position(self, q: np.ndarray) -> np.ndarray:
+        """The tool point in the base frame (one FK, of the tool frame only)."""
+        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        return pin.updateFramePlacement(self.model, self.data, self.tool_frame).translation.copy()
+
     def points(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tool position [3], the LINK_POINTS positions [3, 3] in that order), base frame, one FK."""
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))

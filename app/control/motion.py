@@ -27,8 +27,10 @@ class MoveInterrupted(SafetyViolation):
     """A set-up move braked to rest before its goal: a stop request or a watchdog."""
 
 
-def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0) -> ServoStreamer:
-    """The streamer within ``limits`` (safety.speed_scale applied there) times ``speed_fraction``."""
+def make_streamer(cfg: Config, limits: SafetyLimits, kinematics: Nova2Kinematics,
+                  speed_fraction: float = 1.0) -> ServoStreamer:  # fmt: skip
+    """The streamer within ``limits`` (safety.speed_scale applied there) times ``speed_fraction``, planning the
+    tool at or below safety.tool_speed_planning_margin of the tool-speed limit (itself times ``speed_fraction``)."""
     return ServoStreamer(
         limits.lower_rad,
         limits.upper_rad,
@@ -37,6 +39,8 @@ def make_streamer(cfg: Config, limits: SafetyLimits, speed_fraction: float = 1.0
         limits.max_jerk_rad_s3 * speed_fraction,
         cfg.robot.servo_period_s,
         1.0 / cfg.policy.action_rate_hz,
+        kinematics.tool_position,
+        limits.max_tool_speed_m_s * cfg.safety.tool_speed_planning_margin * speed_fraction,
     )
 
 
@@ -67,7 +71,7 @@ class MotionController:
         self.cfg = cfg
         self.kinematics = kinematics or Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
         self.limits = SafetyLimits.from_config(cfg)
-        self.streamer = make_streamer(cfg, self.limits)
+        self.streamer = make_streamer(cfg, self.limits, self.kinematics)
         self.safety = SafetyChecker(self.limits, self.kinematics, cfg.robot.servo_period_s)
         p = cfg.policy
         self.converter = ActionConverter(
@@ -164,7 +168,7 @@ def move_to_joints(
     if np.any(goal < limits.lower_rad) or np.any(goal > limits.upper_rad):
         raise SafetyViolation(f"move_to_joints: goal {np.round(goal, 4).tolist()} is outside the joint limits")
     period = cfg.robot.servo_period_s
-    streamer = make_streamer(cfg, limits, speed_fraction)
+    streamer = make_streamer(cfg, limits, kinematics, speed_fraction)
     safety = SafetyChecker(limits, kinematics, period)
     safety.check(goal, None)  # the goal's tool position must be inside the workspace box too
     streamer.reset(q_start)

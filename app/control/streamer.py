@@ -10,9 +10,17 @@ velocity. Without a next target the streamer brakes to rest (Ruckig's velocity i
 overshoot, no turning back) and holds. The free Ruckig ignores position
 limits, so targets are clamped here and every planned trajectory's position extrema are
 checked before it is followed.
+
+Ruckig plans in joint space only, so the tool speed is kept here: every servo tick of a planned segment
+is put through FK, and a segment that would move the tool faster than the planning limit is planned again
+slower (its pass-through velocity and the joints' velocity limits scaled down for that segment). An arm
+that starts a chunk late therefore catches up only with the speed the limit leaves. Braking to rest is
+not scaled: a stop is never lengthened (the checker leaves the tool speed out while braking too).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
@@ -33,6 +41,18 @@ KEEP_ABS_RAD_S = 1e-4
 # BrakingStop.quick_travel's duration bound meets Ruckig's own where the longest stop is the simple one: this
 # slack keeps it a bound through rounding.
 QUICK_BOUND_SLACK = 1.0 + 1e-9
+# A segment above the tool-speed planning limit is planned again with joint velocity limits this much lower
+# than the measured excess asks for (the start state is fixed, so one rescale rarely lands exactly), at most
+# this many times; a pass-through velocity is kept this far below the limit.
+TOOL_SPEED_RESCALE = 0.98
+TOOL_SPEED_ATTEMPTS = 8
+# Neither rescaling gets a plan under the planning limit (seen from states just below it, reversing): the slowest
+# plan found is followed if it is within this factor of the planning limit, far inside the checker's own.
+BEST_EFFORT_SLACK = 1.02
+MIN_VELOCITY_LIMIT = 1e-3  # rad/s: Ruckig needs a positive limit for a joint that did not move in the plan
+# After its target a segment is passed at its end velocity until the next action starts: within a servo
+# period or two of the plan's end, so those ticks are checked with it.
+PASSING_STEPS = 2
 
 
 class ServoStreamer:
@@ -45,7 +65,15 @@ class ServoStreamer:
         max_jerk: np.ndarray,
         servo_period_s: float,
         action_period_s: float,
+        tool_position: Callable[[np.ndarray], np.ndarray] | None = None,
+        max_tool_speed_m_s: float = np.inf,
     ):
+        """``tool_position(q)``: the tool point of joints ``q`` (FK); with it, no planned servo tick moves the
+        tool faster than ``max_tool_speed_m_s`` (the checker's limit times the planning margin)."""
+        if tool_position is None and np.isfinite(max_tool_speed_m_s):
+            raise ValueError("a tool-speed limit needs the tool position (FK) to plan with")
+        self._tool_position = tool_position
+        self.max_tool_speed_m_s = max_tool_speed_m_s
         self.lower = np.asarray(lower_rad, dtype=float)
         self.upper = np.asarray(upper_rad, dtype=float)
         self.max_velocity = np.asarray(max_velocity, dtype=float)
@@ -107,6 +135,7 @@ class ServoStreamer:
 
     def _hold(self) -> None:
         self._passing = False
+        self._inp.max_velocity = self.max_velocity  # a segment's lowered limits (tool speed) end with it
         self._inp.control_interface = ControlInterface.Velocity
         self._inp.target_velocity = np.zeros(DOFS)
         self._inp.target_acceleration = np.zeros(DOFS)
@@ -189,12 +218,13 @@ class ServoStreamer:
     def _saved_input(self) -> tuple:
         inp = self._inp
         return (inp.control_interface, np.array(inp.target_position), np.array(inp.target_velocity),
-                np.array(inp.target_acceleration), inp.minimum_duration, self._holding, self._plan_end_s)  # fmt: skip
+                np.array(inp.target_acceleration), inp.minimum_duration, np.array(inp.max_velocity), self._holding,
+                self._plan_end_s)  # fmt: skip
 
     def _restore_input(self, saved: tuple) -> None:
         inp = self._inp
         (inp.control_interface, inp.target_position, inp.target_velocity, inp.target_acceleration,
-         inp.minimum_duration, self._holding, self._plan_end_s) = saved  # fmt: skip
+         inp.minimum_duration, inp.max_velocity, self._holding, self._plan_end_s) = saved  # fmt: skip
 
     def _plan_segment(self, following: np.ndarray | None, duration_s: float, latest_s: float | None = None,
                       hold_if_refused: bool = True) -> bool:  # fmt: skip
@@ -214,8 +244,7 @@ class ServoStreamer:
         start = np.asarray(inp.current_position)
         low, high = np.minimum(start, clamped) - PATH_TOLERANCE_RAD, np.maximum(start, clamped) + PATH_TOLERANCE_RAD
         for scale in VELOCITY_SCALES:
-            inp.target_velocity = velocity * scale
-            plan = self._plan()
+            plan = self._plan_within_tool_speed(velocity * scale, duration_s)
             if plan is None or not self._extrema_within(plan, self.lower, self.upper):
                 continue
             if latest_s is not None and plan.duration > latest_s:
@@ -226,6 +255,81 @@ class ServoStreamer:
         if hold_if_refused:
             self._hold()
         return False
+
+    def _plan_within_tool_speed(self, velocity: np.ndarray, duration_s: float) -> Trajectory | None:
+        """The plan to the target passing it at ``velocity`` (slowed to the planning limit's tool speed), taking
+        at least ``duration_s``, with the joints' velocity limits lowered until no servo tick of it moves the tool
+        faster than that limit (or than the arm moves it now, see :meth:`_tool_speed_now`); None if Ruckig finds
+        no plan or lowering does not get there. Leaves the input set to the plan returned (the joint velocity
+        limits of a plan hold for that plan only).
+
+        Why the velocity limits and not a longer duration: a segment that is late (an arm catching up, its
+        duration down to a servo period) is planned time-optimal, speeding up past the pace and slowing again;
+        forced to take longer with the same end velocity, Ruckig slows down mid-segment or swings past the
+        target to use the time. Lower velocity limits make it cruise at a lower speed instead. Where they do not
+        bind (Ruckig does not always reach a lowered limit from a state above it), a longer duration is tried;
+        failing both, the slowest plan found is taken if it is within ``BEST_EFFORT_SLACK`` of the limit."""
+        inp = self._inp
+        velocity = self._within_tool_speed(velocity)
+        inp.target_velocity, inp.minimum_duration = velocity, duration_s
+        inp.max_velocity = self.max_velocity
+        if self._tool_position is None:
+            return self._plan()
+        allowed = max(self.max_tool_speed_m_s, self._tool_speed_now())
+        best: tuple | None = None  # (peak, the input that planned it)
+        for attempt in range(2 * TOOL_SPEED_ATTEMPTS):
+            plan = self._plan()
+            if plan is None:
+                break
+            peak, joint_speeds = self._peak_tool_speed(plan)
+            if peak <= allowed:
+                return plan
+            if best is None or peak < best[0]:
+                best = (peak, self._saved_input())
+            if attempt < TOOL_SPEED_ATTEMPTS:  # each joint's limit down to the speed it reached, times the excess
+                limit = np.clip(joint_speeds * (allowed / peak * TOOL_SPEED_RESCALE), MIN_VELOCITY_LIMIT,
+                                self.max_velocity)  # fmt: skip
+                inp.max_velocity, inp.target_velocity = limit, np.clip(velocity, -limit, limit)
+            else:  # then the full limits and a longer duration (the velocity limits did not bind: see above)
+                if attempt == TOOL_SPEED_ATTEMPTS:
+                    inp.max_velocity, inp.target_velocity = self.max_velocity, velocity
+                inp.minimum_duration = plan.duration * peak / allowed / TOOL_SPEED_RESCALE
+        if best is not None and best[0] <= allowed * BEST_EFFORT_SLACK:
+            self._restore_input(best[1])
+            return self._plan()
+        inp.max_velocity = self.max_velocity
+        return None
+
+    def _tool_speed_now(self) -> float:
+        """The tool speed the current state carries into the next servo tick whatever is planned from it (the
+        jerk limit changes the joints' velocity by little within a tick): a plan from an arm already at the
+        planning limit, by rounding, may keep that speed but never add to it."""
+        inp, dt, tool = self._inp, self.servo_period_s, self._tool_position
+        q, v, a = (np.asarray(x) for x in (inp.current_position, inp.current_velocity, inp.current_acceleration))
+        return float(np.linalg.norm(tool(q + v * dt + 0.5 * a * dt * dt) - tool(q))) / dt
+
+    def _within_tool_speed(self, velocity: np.ndarray) -> np.ndarray:
+        """``velocity`` at the target, scaled down so that the tool passes the target below the planning limit."""
+        if self._tool_position is None or not np.any(velocity):
+            return velocity
+        dt, tool = self.servo_period_s, self._tool_position
+        speed = float(np.linalg.norm(tool(self._target + velocity * dt) - tool(self._target))) / dt
+        allowed = self.max_tool_speed_m_s * TOOL_SPEED_RESCALE
+        return velocity * (allowed / speed) if speed > allowed else velocity
+
+    def _peak_tool_speed(self, trajectory: Trajectory) -> tuple[float, np.ndarray]:
+        """The fastest tool motion between two servo ticks the plan would send, as the checker measures it (the
+        ticks :meth:`step` would take, one period apart from now, the last at the plan's end, then
+        ``PASSING_STEPS`` more at the end velocity), and each joint's fastest between those ticks."""
+        dt, duration, tool = self.servo_period_s, trajectory.duration, self._tool_position
+        times = [*np.arange(dt, duration, dt), duration]
+        end_position, end_velocity = (np.asarray(v) for v in trajectory.at_time(duration)[:2])
+        joints = [trajectory.at_time(t)[0] for t in times]
+        joints += [end_position + end_velocity * dt * k for k in range(1, PASSING_STEPS + 1)]
+        samples = np.array([self._inp.current_position, *joints])
+        tools = np.array([tool(q) for q in samples])
+        peak = float(np.linalg.norm(np.diff(tools, axis=0), axis=1).max())
+        return peak / dt, np.abs(np.diff(samples, axis=0)).max(axis=0) / dt
 
     def _pass_through_velocity(self, following: np.ndarray | None) -> np.ndarray:
         """The velocity to pass the current target with, within the velocity limits: a Catmull-Rom spline's,

@@ -15,6 +15,7 @@ from app.control.safety import SafetyChecker, SafetyLimits, SafetyViolation
                                                 ("streamer holds its limits", 60),
                                                 ("hand-over holds the limits", 60),
                                                 ("braking margin keeps the arm inside", 15),
+                                                ("chunked paces stay below the planning margin", 15),
                                                 ("quick stop bound holds", 300)])  # fmt: skip
 def test_safety_property(name, examples):
     hypothesis_test(name, examples)()
@@ -67,20 +68,49 @@ def test_speed_scale_scales_every_limit_of_the_checker_and_the_streamer():
     assert np.allclose(motion.streamer.max_velocity, quarter.limits.max_velocity_rad_s)
 
 
-def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
-    """A far absolute target at a quarter speed trips the tool-speed check: the command is taken back and the
-    stop that follows runs to rest within every joint limit (it used to be refused at once: Stop() at speed)."""
+def far_target_controller(s):
+    """A controller at ``s``'s speed scale, at home, given an absolute target 0.3 m sideways: a segment that
+    joint limits alone would plan at twice the tool-speed limit."""
     import pinocchio as pin
 
-    from app.benches.safety import BRAKE_TICKS, assert_within_limits
-
-    s = setup(0.25)
     cfg = dataclasses.replace(s.cfg, policy=dataclasses.replace(s.cfg.policy, action_representation="ee_absolute"))
     motion = MotionController(cfg, s.kinematics)
     motion.reset(s.home)
     motion.start_chunk(s.home)
     pose = s.kinematics.fk(s.home)
-    motion.push_action(np.concatenate([pose.translation + [0, 0.3, 0], pin.log3(pose.rotation), [0.5]]))
+    target = pose.translation + [0, 0.3, 0]
+    motion.push_action(np.concatenate([target, pin.log3(pose.rotation), [0.5]]))
+    return motion, target
+
+
+def test_a_far_target_is_planned_below_the_tool_speed_limit_and_reached():
+    """The streamer time-scales the segment: no tick above the planning margin of the tool-speed limit, no
+    trip of the checker, and the arm comes to rest on the target."""
+    s = setup(0.25)
+    motion, target = far_target_controller(s)
+    sent = [s.home]
+    for _ in range(2000):
+        sent.append(motion.tick())
+        if motion.streamer.at_rest:
+            break
+    assert motion.streamer.at_rest
+    tool = np.array([s.kinematics.fk(q).translation for q in sent])
+    speeds = np.linalg.norm(np.diff(tool, axis=0), axis=1) / s.cfg.robot.servo_period_s
+    planned = s.cfg.safety.tool_speed_planning_margin * s.limits.max_tool_speed_m_s
+    assert speeds.max() <= planned * (1 + 1e-6) and speeds.max() > 0.8 * planned
+    assert np.linalg.norm(tool[-1] - target) < 1e-3
+
+
+def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
+    """A checker stricter than the speed the streamer plans for (the checker is the last line) trips on the
+    tool speed: the command is taken back and the stop that follows runs to rest within every joint limit
+    (it used to be refused at once: Stop() at speed)."""
+    from app.benches.safety import BRAKE_TICKS, assert_within_limits
+
+    s = setup(0.25)
+    motion, _ = far_target_controller(s)
+    stricter = dataclasses.replace(s.limits, max_tool_speed_m_s=0.5 * s.limits.max_tool_speed_m_s)
+    motion.safety = SafetyChecker(stricter, s.kinematics, s.cfg.robot.servo_period_s)
     sent = [s.home]
     with pytest.raises(SafetyViolation, match="tool speed"):
         for _ in range(500):
@@ -91,4 +121,17 @@ def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
             break
         sent.append(motion.tick())
     assert motion.streamer.at_rest and len(sent) > 5
-    assert_within_limits(np.array(sent), s.limits, cfg.robot.servo_period_s)
+    assert_within_limits(np.array(sent), s.limits, s.cfg.robot.servo_period_s)
+
+
+def test_a_chunk_from_an_arm_just_below_the_planning_limit_is_planned_not_refused():
+    """Hypothesis's example: from this state no rescaling got a plan under the margin and the target was refused
+    (Stop at speed); the slowest plan found, within the streamer's best-effort slack, is followed instead."""
+    from hypothesis import Phase, example, given, settings
+
+    from app.benches.safety import PROPERTIES, SCALES
+
+    prop, strategies = PROPERTIES["chunked paces stay below the planning margin"]
+    run = example([([0.0, 0.625, -0.1875], 0.9375, 7, 0.0)], [-0.0625, -0.0625, 0.125, 0.0, 0.0, 0.0], 1.0)(
+        given(*strategies, SCALES)(prop))
+    settings(phases=[Phase.explicit], database=None, deadline=None)(run)()

@@ -10,6 +10,7 @@ import pytest
 from app.benches.mock_episode import mock_episodes
 from app.benches.sleeping_engine import SleepingEngine, SleepingStandIn
 from app.config import CONFIG_DIR, load_config
+from app.control.streamer import BEST_EFFORT_SLACK
 from app.runtime import episode as episode_module
 from app.runtime.episode import EpisodeRunner, connect_hardware
 from app.runtime.session import SimWorld, build_engine
@@ -50,7 +51,7 @@ def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engin
         finally:
             engine.close()
             hw.close()
-        snapshot = world.mock.call("snapshot", 200)
+        snapshot = world.mock.call("snapshot", 1000)
     # The app never commands what the arm cannot do: no overspeed alarm from the mock, whatever the fault.
     assert snapshot["overspeed_alarms"] == 0, world_alarms(snapshot)
     return result, snapshot
@@ -220,3 +221,53 @@ def test_recording_readable_after_a_crash_of_the_episode_loop(tmp_path, monkeypa
     result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=6.0)
     assert_stopped(result, snapshot, "internal error ZeroDivisionError")
     verify_recording(result.recording)
+
+
+class SidewaysEngine(SleepingEngine):
+    """Chunks that move the tool sideways (base y) at ``pace_m_s``, reversing every chunk: from rest after
+    each inference wait in vanilla, through a reversal at each chunk's start in every mode."""
+
+    pace_m_s = 0.1
+
+    def __init__(self, cfg, settings):
+        super().__init__(cfg, settings, *FAST)
+
+    def _chunk(self, chunk_id):
+        p = self.cfg.policy
+        actions = np.zeros((p.chunk_size, p.features.action_dim))
+        sign = 1.0 if chunk_id % 2 == 0 else -1.0
+        steps = np.arange(1, p.chunk_size + 1)
+        actions[:, p.features.action_layout.translation[1]] = sign * self.pace_m_s / p.action_rate_hz * steps
+        actions[:, list(p.features.action_layout.gripper)] = 0.5
+        return actions
+
+
+def servoj_tool_speeds(cfg, commands) -> np.ndarray:
+    """The tool speed each ServoJ the mock received implies from the one before it (FK here, over its t)."""
+    from app.control.kinematics import Nova2Kinematics
+
+    kin = Nova2Kinematics(cfg.robot.tool_offset, cfg.robot.joint_limits_rad)
+    servoj = [c for c in commands if c.startswith("ServoJ(")]
+    joints = np.radians([[float(v) for v in c[len("ServoJ("):].split(",")[:6]] for c in servoj])
+    tool = np.array([kin.fk(q).translation for q in joints])
+    return np.linalg.norm(np.diff(tool, axis=0), axis=1) / cfg.robot.servo_period_s
+
+
+@pytest.mark.parametrize("scale, pace", [(0.25, 0.10), (1.0, 0.45)], ids=["scale 0.25, 0.10 m per s",
+                                                                          "scale 1.0, 0.45 m per s"])  # fmt: skip
+@pytest.mark.parametrize("mode", ["vanilla", "n1", "rtc", "uad"])
+def test_a_steady_sideways_pace_below_the_tool_speed_limit_is_planned_within_it(tmp_path, monkeypatch, mode, scale,
+                                                                                  pace):  # fmt: skip
+    from app.policy.engine import EngineSettings
+
+    cfg = sim_cfg(**{"uad.mode": mode, "safety.speed_scale": scale})
+    monkeypatch.setattr(SidewaysEngine, "pace_m_s", pace)
+    engine = SidewaysEngine(cfg, EngineSettings.from_config(cfg))
+    result, snapshot = run_episode(tmp_path, cfg, seconds=2.0, engine=engine)
+    assert result.stop_reason == "time limit" and not result.faulted, result.stop_reason
+    speeds = servoj_tool_speeds(cfg, snapshot["commands"])
+    assert len(speeds) > 100
+    limit = cfg.safety.max_tool_speed_m_s * scale
+    # the streamer's best effort where no plan fits under the margin; 1e-3: ServoJ's joint values are rounded
+    assert speeds.max() <= cfg.safety.tool_speed_planning_margin * limit * BEST_EFFORT_SLACK * (1 + 1e-3), (
+        speeds.max() / limit)
