@@ -46,10 +46,8 @@ QUICK_BOUND_SLACK = 1.0 + 1e-9
 # this many times; a pass-through velocity is kept this far below the limit.
 TOOL_SPEED_RESCALE = 0.98
 TOOL_SPEED_ATTEMPTS = 8
-# Neither rescaling gets a plan under the planning limit (seen from states just below it, reversing): the slowest
-# plan found is followed if it is within this factor of the planning limit, far inside the checker's own.
-BEST_EFFORT_SLACK = 1.02
 MIN_VELOCITY_LIMIT = 1e-3  # rad/s: Ruckig needs a positive limit for a joint that did not move in the plan
+COMMITTED_SPEED_TOLERANCE = 1e-3  # rad/s a joint's acceleration still adds: below it, no FK of the committed speed
 # After its target a segment is passed at its end velocity until the next action starts: within a servo
 # period or two of the plan's end, so those ticks are checked with it.
 PASSING_STEPS = 2
@@ -68,12 +66,14 @@ class ServoStreamer:
         tool_position: Callable[[np.ndarray], np.ndarray] | None = None,
         max_tool_speed_m_s: float = np.inf,
     ):
-        """``tool_position(q)``: the tool point of joints ``q`` (FK); with it, no planned servo tick moves the
-        tool faster than ``max_tool_speed_m_s`` (the checker's limit times the planning margin)."""
+        """``tool_position(q)``: the tool point of joints ``q`` (FK); with it, planned servo ticks move the tool
+        no faster than ``max_tool_speed_m_s`` (the checker's limit times the planning margin) wherever a re-plan
+        gets there (see :meth:`_plan_within_tool_speed`)."""
         if tool_position is None and np.isfinite(max_tool_speed_m_s):
             raise ValueError("a tool-speed limit needs the tool position (FK) to plan with")
         self._tool_position = tool_position
         self.max_tool_speed_m_s = max_tool_speed_m_s
+        self.over_margin_plans = 0  # plans followed above max_tool_speed_m_s: none got under it (see above)
         self.lower = np.asarray(lower_rad, dtype=float)
         self.upper = np.asarray(upper_rad, dtype=float)
         self.max_velocity = np.asarray(max_velocity, dtype=float)
@@ -244,69 +244,89 @@ class ServoStreamer:
         start = np.asarray(inp.current_position)
         low, high = np.minimum(start, clamped) - PATH_TOLERANCE_RAD, np.maximum(start, clamped) + PATH_TOLERANCE_RAD
         for scale in VELOCITY_SCALES:
-            plan = self._plan_within_tool_speed(velocity * scale, duration_s)
-            if plan is None or not self._extrema_within(plan, self.lower, self.upper):
-                continue
-            if latest_s is not None and plan.duration > latest_s:
-                continue
-            if scale == 0.0 or self._extrema_within(plan, low, high):
+
+            def acceptable(plan: Trajectory, scale=scale) -> bool:
+                if not self._extrema_within(plan, self.lower, self.upper):
+                    return False
+                if latest_s is not None and plan.duration > latest_s:
+                    return False
+                return scale == 0.0 or self._extrema_within(plan, low, high)
+
+            plan = self._plan_within_tool_speed(velocity * scale, duration_s, acceptable)
+            if plan is not None:
                 self._plan_end_s = self._segment_steps * self.servo_period_s + plan.duration
                 return True
         if hold_if_refused:
             self._hold()
         return False
 
-    def _plan_within_tool_speed(self, velocity: np.ndarray, duration_s: float) -> Trajectory | None:
+    def _plan_within_tool_speed(self, velocity: np.ndarray, duration_s: float,
+                                acceptable: Callable[[Trajectory], bool]) -> Trajectory | None:  # fmt: skip
         """The plan to the target passing it at ``velocity`` (slowed to the planning limit's tool speed), taking
-        at least ``duration_s``, with the joints' velocity limits lowered until no servo tick of it moves the tool
-        faster than that limit (or than the arm moves it now, see :meth:`_tool_speed_now`); None if Ruckig finds
-        no plan or lowering does not get there. Leaves the input set to the plan returned (the joint velocity
-        limits of a plan hold for that plan only).
+        at least ``duration_s``, re-planned slower until no servo tick of it moves the tool faster than that
+        limit (or than the arm is already committed to, see :meth:`_tool_speed_now`). None if Ruckig finds no
+        plan or the first is not ``acceptable`` (joint limits, path: checked before any FK). Leaves the input set
+        to the plan returned (the joint velocity limits of a plan hold for that plan only).
 
-        Why the velocity limits and not a longer duration: a segment that is late (an arm catching up, its
+        Slower means first the joints' velocity limits lowered to the speeds the plan reached times the excess,
+        then (where they do not bind: Ruckig does not always reach a lowered limit from a state above it) the
+        full limits and a longer duration. Not the duration first: a late segment (an arm catching up, its
         duration down to a servo period) is planned time-optimal, speeding up past the pace and slowing again;
         forced to take longer with the same end velocity, Ruckig slows down mid-segment or swings past the
-        target to use the time. Lower velocity limits make it cruise at a lower speed instead. Where they do not
-        bind (Ruckig does not always reach a lowered limit from a state above it), a longer duration is tried;
-        failing both, the slowest plan found is taken if it is within ``BEST_EFFORT_SLACK`` of the limit."""
+        target to use the time, where lower velocity limits make it cruise slower. A re-planned plan that is not
+        ``acceptable`` is skipped. Should none get under the limit (a chunk that turns while the arm moves fast:
+        Ruckig's joint profiles add up to a faster tool through the turn), the slowest acceptable one is
+        followed and counted in :attr:`over_margin_plans`: the checker, the last line, judges each of its ticks,
+        as it did before this planning; refusing it here would stop the arm even where every tick is inside."""
         inp = self._inp
         velocity = self._within_tool_speed(velocity)
         inp.target_velocity, inp.minimum_duration = velocity, duration_s
         inp.max_velocity = self.max_velocity
+        plan = self._plan()
+        if plan is None or not acceptable(plan):
+            return None
         if self._tool_position is None:
-            return self._plan()
-        allowed = max(self.max_tool_speed_m_s, self._tool_speed_now())
-        best: tuple | None = None  # (peak, the input that planned it)
+            return plan
+        allowed = self.max_tool_speed_m_s
+        peak, ticks = self._peak_tool_speed(plan)
+        if peak <= allowed:
+            return plan
+        allowed = max(allowed, self._tool_speed_now())  # over the limit: is it the speed the arm already has?
+        if peak <= allowed:
+            return plan
+        best, first_duration = (peak, self._saved_input()), plan.duration
         for attempt in range(2 * TOOL_SPEED_ATTEMPTS):
-            plan = self._plan()
-            if plan is None:
-                break
-            peak, joint_speeds = self._peak_tool_speed(plan)
-            if peak <= allowed:
-                return plan
-            if best is None or peak < best[0]:
-                best = (peak, self._saved_input())
             if attempt < TOOL_SPEED_ATTEMPTS:  # each joint's limit down to the speed it reached, times the excess
+                joint_speeds = np.abs(np.diff(ticks, axis=0)).max(axis=0) / self.servo_period_s
                 limit = np.clip(joint_speeds * (allowed / peak * TOOL_SPEED_RESCALE), MIN_VELOCITY_LIMIT,
                                 self.max_velocity)  # fmt: skip
                 inp.max_velocity, inp.target_velocity = limit, np.clip(velocity, -limit, limit)
-            else:  # then the full limits and a longer duration (the velocity limits did not bind: see above)
+            else:  # the full limits and a longer duration
                 if attempt == TOOL_SPEED_ATTEMPTS:
-                    inp.max_velocity, inp.target_velocity = self.max_velocity, velocity
-                inp.minimum_duration = plan.duration * peak / allowed / TOOL_SPEED_RESCALE
-        if best is not None and best[0] <= allowed * BEST_EFFORT_SLACK:
-            self._restore_input(best[1])
-            return self._plan()
-        inp.max_velocity = self.max_velocity
-        return None
+                    inp.max_velocity, inp.target_velocity, plan = self.max_velocity, velocity, None
+                longest = first_duration if plan is None else plan.duration
+                inp.minimum_duration = longest * peak / allowed / TOOL_SPEED_RESCALE
+            plan = self._plan()
+            if plan is None or not acceptable(plan):
+                continue
+            peak, ticks = self._peak_tool_speed(plan)
+            if peak <= allowed:
+                return plan
+            if peak < best[0]:
+                best = (peak, self._saved_input())
+        self.over_margin_plans += 1
+        self._restore_input(best[1])
+        return self._plan()
 
     def _tool_speed_now(self) -> float:
-        """The tool speed the current state carries into the next servo tick whatever is planned from it (the
-        jerk limit changes the joints' velocity by little within a tick): a plan from an arm already at the
-        planning limit, by rounding, may keep that speed but never add to it."""
+        """The tool speed the arm is already committed to whatever is planned from here: each joint's velocity
+        once its acceleration is brought to zero as fast as the jerk limit allows (v + a|a| / 2J). A plan from
+        an arm that is still speeding up when a new target comes (a chunk that turns while the arm is at the
+        limit) may reach that speed, but never more."""
         inp, dt, tool = self._inp, self.servo_period_s, self._tool_position
         q, v, a = (np.asarray(x) for x in (inp.current_position, inp.current_velocity, inp.current_acceleration))
-        return float(np.linalg.norm(tool(q + v * dt + 0.5 * a * dt * dt) - tool(q))) / dt
+        committed = v + a * np.abs(a) * self._half_inverse_jerk
+        return float(np.linalg.norm(tool(q + committed * dt) - tool(q))) / dt
 
     def _within_tool_speed(self, velocity: np.ndarray) -> np.ndarray:
         """``velocity`` at the target, scaled down so that the tool passes the target below the planning limit."""
@@ -318,18 +338,37 @@ class ServoStreamer:
         return velocity * (allowed / speed) if speed > allowed else velocity
 
     def _peak_tool_speed(self, trajectory: Trajectory) -> tuple[float, np.ndarray]:
-        """The fastest tool motion between two servo ticks the plan would send, as the checker measures it (the
-        ticks :meth:`step` would take, one period apart from now, the last at the plan's end, then
-        ``PASSING_STEPS`` more at the end velocity), and each joint's fastest between those ticks."""
-        dt, duration, tool = self.servo_period_s, trajectory.duration, self._tool_position
-        times = [*np.arange(dt, duration, dt), duration]
-        end_position, end_velocity = (np.asarray(v) for v in trajectory.at_time(duration)[:2])
-        joints = [trajectory.at_time(t)[0] for t in times]
-        joints += [end_position + end_velocity * dt * k for k in range(1, PASSING_STEPS + 1)]
-        samples = np.array([self._inp.current_position, *joints])
-        tools = np.array([tool(q) for q in samples])
-        peak = float(np.linalg.norm(np.diff(tools, axis=0), axis=1).max())
-        return peak / dt, np.abs(np.diff(samples, axis=0)).max(axis=0) / dt
+        """The fastest tool motion between two servo ticks the plan would send, as the checker measures it, and
+        the joints of those ticks (from now: one period apart, the last at the plan's end, then ``PASSING_STEPS``
+        more at the end velocity). Where a tick is still speeding a joint up, the speed that joint is committed
+        to (:meth:`_tool_speed_now`) counts too: a new target may take over at any tick, and a plan from there
+        could not avoid it. Runs on every plan: a plain loop, as numpy's per-call cost outweighs a dozen rows."""
+        dt, duration, tool, at_time = self.servo_period_s, trajectory.duration, self._tool_position, trajectory.at_time
+        half_inverse_jerk = self._half_inverse_jerk
+        steps = int(duration / dt)
+        times = [k * dt for k in range(1, steps + 1) if k * dt < duration]
+        times.append(duration)
+        ticks, peak = [np.asarray(self._inp.current_position)], 0.0
+        previous = tool(ticks[0])
+        for t in times:
+            q, v, a = (np.asarray(x) for x in at_time(t)[:3])
+            position = tool(q)
+            step = position - previous
+            peak = max(peak, float(step @ step))
+            added = a * np.abs(a) * half_inverse_jerk
+            if np.abs(added).max() > COMMITTED_SPEED_TOLERANCE:
+                step = tool(q + (v + added) * dt) - position
+                peak = max(peak, float(step @ step))
+            ticks.append(q)
+            previous = position
+        end_velocity = np.asarray(at_time(duration)[1])
+        for _ in range(PASSING_STEPS):
+            ticks.append(ticks[-1] + end_velocity * dt)
+            position = tool(ticks[-1])
+            step = position - previous
+            peak = max(peak, float(step @ step))
+            previous = position
+        return peak**0.5 / dt, np.array(ticks)
 
     def _pass_through_velocity(self, following: np.ndarray | None) -> np.ndarray:
         """The velocity to pass the current target with, within the velocity limits: a Catmull-Rom spline's,

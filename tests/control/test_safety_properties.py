@@ -125,13 +125,21 @@ def test_a_tool_speed_fault_still_brakes_to_rest_within_the_limits():
 
 
 def test_a_chunk_from_an_arm_just_below_the_planning_limit_is_planned_not_refused():
-    """Hypothesis's example: from this state no rescaling got a plan under the margin and the target was refused
-    (Stop at speed); the slowest plan found, within the streamer's best-effort slack, is followed instead."""
+    """Hypothesis's examples, each of which ended in a refused target (a stop the targets do not call for) while
+    the re-planning was being built: chunks that start or turn while the arm is at the planning limit. Where no
+    re-plan gets under the margin, the slowest one is followed (and counted); the property bounds it."""
     from hypothesis import Phase, example, given, settings
 
     from app.benches.safety import PROPERTIES, SCALES
 
     prop, strategies = PROPERTIES["chunked paces stay below the planning margin"]
-    run = example([([0.0, 0.625, -0.1875], 0.9375, 7, 0.0)], [-0.0625, -0.0625, 0.125, 0.0, 0.0, 0.0], 1.0)(
-        given(*strategies, SCALES)(prop))
+    run = given(*strategies, SCALES)(prop)
+    for chunks, start, scale in (
+        ([([0.0, 0.625, -0.1875], 0.9375, 7, 0.0)], [-0.0625, -0.0625, 0.125, 0.0, 0.0, 0.0], 1.0),
+        ([([0.0, 0.0, 0.5], 1.0, 1, 0.0), ([0.0, 1.0, -0.5], 1.0, 9, 0.0), ([0.0, 0.0, 1.0], 1.0, 1, 0.0)],
+         [-0.125, 0.125, 0.0, 0.0, 0.0, 0.0], 1.0),
+        ([([0.0, -1.0, 0.0], 0.6875, 4, 0.0), ([0.0, 1.0, -1.0], 0.75, 8, 0.1), ([0.0, 0.0, 1.0], 1.0, 1, 0.0)],
+         [0.0] * 6, 0.25),
+    ):  # fmt: skip
+        run = example(chunks, start, scale)(run)
     settings(phases=[Phase.explicit], database=None, deadline=None)(run)()

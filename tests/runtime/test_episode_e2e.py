@@ -10,7 +10,6 @@ import pytest
 from app.benches.mock_episode import mock_episodes
 from app.benches.sleeping_engine import SleepingEngine, SleepingStandIn
 from app.config import CONFIG_DIR, load_config
-from app.control.streamer import BEST_EFFORT_SLACK
 from app.runtime import episode as episode_module
 from app.runtime.episode import EpisodeRunner, connect_hardware
 from app.runtime.session import SimWorld, build_engine
@@ -268,6 +267,5 @@ def test_a_steady_sideways_pace_below_the_tool_speed_limit_is_planned_within_it(
     speeds = servoj_tool_speeds(cfg, snapshot["commands"])
     assert len(speeds) > 100
     limit = cfg.safety.max_tool_speed_m_s * scale
-    # the streamer's best effort where no plan fits under the margin; 1e-3: ServoJ's joint values are rounded
-    assert speeds.max() <= cfg.safety.tool_speed_planning_margin * limit * BEST_EFFORT_SLACK * (1 + 1e-3), (
-        speeds.max() / limit)
+    # 1e-3: ServoJ's joint values are rounded on the wire
+    assert speeds.max() <= cfg.safety.tool_speed_planning_margin * limit * (1 + 1e-3), speeds.max() / limit
