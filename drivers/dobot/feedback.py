@@ -9,6 +9,12 @@ Before the state is judged stale, what the socket already holds is taken in on t
 (:meth:`FeedbackClient.refresh`), so that packets which arrived on time are not judged stale because
 the reader thread was kept from running (another thread of the process holding the GIL: seen for
 330 ms in `record --mock`, with 41 packets waiting in the socket). Read the state after ``stale``.
+
+Each packet is stamped with the kernel's receive time (SO_TIMESTAMPNS, on the wall clock, brought to the
+monotonic one), not with the moment a thread got to read it: a reader kept from running would otherwise make
+on-time feedback look old, and put a recorder's frame-time interpolation between packets off by its delay.
+A stamp is never later than the read and never more than ``MAX_STAMP_AGE_S`` before it (a wall-clock step
+between the two clocks' readings cannot make stale feedback look fresh).
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ import numpy as np
 
 from drivers.dobot import protocol as p
 
+# Linux's SO_TIMESTAMPNS (its SCM_TIMESTAMPNS; Python does not name it).
+SO_TIMESTAMPNS = 35
+MAX_STAMP_AGE_S = 1.0
 _HEADER = struct.pack("<H", p.PACKET_SIZE)
 _TEST = struct.pack("<Q", p.TEST_VALUE)
 
@@ -44,6 +53,7 @@ class FeedbackClient:
         self._fresh = threading.Condition(self._lock)
         self._read_lock = threading.Lock()  # one reader of the socket at a time: the thread or refresh()
         self._buffer = bytearray()
+        self._kernel_stamps = False
 
     def start(self) -> FeedbackClient:
         self.stop()
@@ -52,6 +62,11 @@ class FeedbackClient:
         except OSError as exc:
             raise ConnectionError(f"feedback {self.host}:{self.port}: cannot connect: {exc}") from None
         self._sock.setblocking(False)  # the thread waits in select(); recv() only takes what is there
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._kernel_stamps = True
+        except OSError:  # not Linux: stamped when read
+            self._kernel_stamps = False
         self._buffer = bytearray()
         self._stop.clear()
         self.lost_reason = None
@@ -124,7 +139,7 @@ class FeedbackClient:
         with self._read_lock:
             while True:
                 try:
-                    data = sock.recv(65536)
+                    data, received_ns = self._receive(sock)
                 except BlockingIOError:
                     return True
                 except OSError as exc:
@@ -134,9 +149,23 @@ class FeedbackClient:
                     self._report_lost("closed by the controller")
                     return False
                 self._buffer += data
-                self._consume(self._buffer)
+                self._consume(self._buffer, received_ns)
 
-    def _consume(self, buffer: bytearray) -> None:
+    def _receive(self, sock: socket.socket) -> tuple[bytes, int]:
+        """What the socket holds, and when the kernel received it (monotonic ns; see the module's docstring)."""
+        if not self._kernel_stamps:
+            return sock.recv(65536), time.monotonic_ns()
+        # a packet's worth at a time: a read that takes in several packets carries one stamp for all of them
+        data, ancillary, _, _ = sock.recvmsg(p.PACKET_SIZE, socket.CMSG_SPACE(16))
+        now = time.monotonic_ns()
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+                seconds, nanoseconds = struct.unpack("qq", payload[:16])
+                stamp = seconds * 1_000_000_000 + nanoseconds - (time.time_ns() - time.monotonic_ns())
+                return data, min(now, max(stamp, now - int(MAX_STAMP_AGE_S * 1e9)))
+        return data, now
+
+    def _consume(self, buffer: bytearray, received_ns: int) -> None:
         while len(buffer) >= p.PACKET_SIZE:
             chunk = bytes(buffer[: p.PACKET_SIZE])
             try:
@@ -150,9 +179,8 @@ class FeedbackClient:
                 del buffer[: self._resync_offset(buffer)]
                 continue
             del buffer[: p.PACKET_SIZE]
-            now = time.monotonic_ns()
             with self._fresh:
-                self._latest, self._received_ns = record.copy(), now
+                self._latest, self._received_ns = record.copy(), received_ns
                 self.packets += 1
                 self._fresh.notify_all()
 

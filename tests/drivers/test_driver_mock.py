@@ -238,3 +238,23 @@ def test_v3_emulation_takes_motion_on_its_own_port():
                 arm.motion.request(p.servo_j(HOME, 0.008, 50, 500, firmware="v3"))
         finally:
             arm.close()
+
+
+def test_a_packet_read_late_is_stamped_with_its_arrival_not_the_read():
+    """The reader thread (or refresh) may run late: a packet is stamped when the kernel received it, so the age of
+    the feedback, and a recorder's frame-time interpolation between packets, do not take in the reader's delay."""
+    server = socket.create_server(("127.0.0.1", 0))
+    fb = FeedbackClient("127.0.0.1", server.getsockname()[1], stale_after_s=1.0).start()
+    conn, _ = server.accept()
+    try:
+        with fb._read_lock:  # the reader kept from running (another thread holding the GIL, a loaded core)
+            sent_ns = time.monotonic_ns()
+            conn.sendall(p.empty_packet().tobytes())
+            time.sleep(0.1)
+        assert wait_until(lambda: fb.packets == 1)
+        _, received_ns = fb.latest()
+        assert sent_ns <= received_ns < sent_ns + 20_000_000, (received_ns - sent_ns) / 1e6
+    finally:
+        fb.stop()
+        conn.close()
+        server.close()
