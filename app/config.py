@@ -179,6 +179,10 @@ class SafetyConfig:
     # Measured joints further than this from the last ServoJ sent (any joint) is a fault. At full speed
     # the arm trails the command by about (two servo periods + its own lag) x speed: ~0.04 rad at 1.57 rad/s.
     max_tracking_error_rad: float = field(default=0.1, metadata=_check(0.0, 1.0, lo_open=True))
+    # How long the measured joints trail the last ServoJ sent (queued ServoJ, feedback age, the servo's own lag):
+    # each joint's tracking limit is this times its commanded speed plus max_tracking_error_rad (the at-rest
+    # limit), capped at 0.2 rad. `nova-uad bringup` measures it on the arm; the mock's is 0.01 s.
+    tracking_lag_s: float = field(default=0.01, metadata=_check(0.0, 0.2))
     # Multiplies every velocity, acceleration and jerk limit the streamer and the checker use (the joints'
     # and the tool speed): the controller's SpeedFactor does not scale ServoJ. real.yaml starts at 0.25.
     speed_scale: float = field(default=1.0, metadata=_check(0.0, 1.0, lo_open=True))

@@ -100,7 +100,8 @@ safety:
   inference_stall_s: 2.0       # a chunk not done in this long: controlled stop
   camera_stale_s: 0.5          # a camera without a new frame for this long: controlled stop
   max_queue_lag: 8             # ServoJ queue ids ahead of CurrentCommandId before stopping
-  max_tracking_error_rad: 0.1  # measured joints this far from the last ServoJ sent: controlled stop
+  max_tracking_error_rad: 0.1  # measured joints this far from the last ServoJ sent (at rest): Stop() where it is
+  tracking_lag_s: 0.01         # plus this times each joint's commanded speed, capped at 0.2 rad (bringup measures it)
 
 controller:                    # the servo loop's own process (owns the arm's connections while it moves)
   realtime_priority: 80        # SCHED_FIFO priority to ask for (1-99; 0: none); refused -> runs without, says so

@@ -6,7 +6,7 @@ import time
 import pytest
 import yaml
 
-from app.commands.bringup import Guide, StepFailed, step_drag_button, step_estop, step_servoj_t
+from app.commands.bringup import Guide, StepFailed, step_drag_button, step_estop, step_joint_moves, step_servoj_t
 from app.config import CONFIG_DIR, load_config
 from drivers.dobot.arm import NovaArm
 from drivers.mock.controller import MockController, MockSettings
@@ -24,6 +24,8 @@ def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(calibrated_co
     assert steps["estop"]["safety_state_pressed"] & 1 == 0 and steps["estop"]["safety_state_released"] & 1 == 1
     assert [m["joint"] for m in steps["joint_moves"]["moves"]] == [1, 2, 3, 4, 5, 6]
     assert all(abs(m["measured_deg"] - 2.0) < 0.2 for m in steps["joint_moves"]["moves"])
+    # the mock's servo lags 10 ms; queued ServoJ and the feedback's age add to what the tracking check sees
+    assert 0.01 <= steps["joint_moves"]["tracking_lag_s"] < 0.1, steps["joint_moves"]["tracking_lag_s"]
     assert steps["servoj_t"]["smallest_t_s"] == 0.004  # the sim emulates firmware v4.6
     assert steps["gripper"]["checked"] and steps["gripper"]["status_updates"] >= 3
     assert not list(calibrated_copy.calibration_dir.glob(".*"))  # written atomically: no temporary left behind
@@ -102,3 +104,12 @@ def test_an_estop_press_the_app_does_not_see_fails_the_step(arm_on_mock):
     guide.timeout_s = 0.5
     with pytest.raises(StepFailed, match="did not see the E-stop pressed"):
         step_estop(arm, cfg, guide)
+
+
+def test_the_tracking_lag_measured_in_the_joint_moves_is_the_mock_s_lag_and_its_queue(arm_on_mock):
+    """The mock's servo lags 10 ms behind its reference; what the app's tracking check sees adds the ServoJ queued
+    ahead and the feedback's age: measured on the joint moves, written with them."""
+    cfg, arm, mock = arm_on_mock
+    result = step_joint_moves(arm, cfg, Guide(InProcess(mock), say=lambda _: None))
+    assert 0.01 <= result["tracking_lag_s"] < 0.15, result["tracking_lag_s"]  # 20 ms ServoJ here, 4 queued at most
+    assert result["configured_tracking_lag_s"] == cfg.safety.tracking_lag_s

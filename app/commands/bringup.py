@@ -202,10 +202,12 @@ def step_joint_moves(arm, cfg: Config, guide: Guide) -> dict:
 
     r = cfg.robot
     kinematics = Nova2Kinematics(r.tool_offset, r.joint_limits_rad)
+    lag = TrackingLag(r.servo_period_s)
 
     def move(goal):
+        lag.restart()
         try:
-            move_paced(cfg, arm, kinematics, goal, BRINGUP_SPEED_FRACTION)
+            move_paced(cfg, arm, kinematics, goal, BRINGUP_SPEED_FRACTION, lambda q: lag.sample(q, arm.state().q_rad))
         except (SafetyViolation, RuntimeError, ConnectionError) as exc:  # also a refused ServoJ or a lagging queue
             with contextlib.suppress(Exception):
                 arm.stop()
@@ -229,7 +231,45 @@ def step_joint_moves(arm, cfg: Config, guide: Guide) -> dict:
     worst = max(m["max_error_deg"] for m in moves)
     if worst > JOINT_TOLERANCE_DEG:
         raise StepFailed(f"a joint ended {worst:.3f} deg from its command (tolerance {JOINT_TOLERANCE_DEG} deg)")
-    return {"speed_fraction": BRINGUP_SPEED_FRACTION, "moves": moves}
+    measured = lag.seconds()
+    configured = cfg.safety.tracking_lag_s
+    guide.say(f"  tracking lag: the measured joints trail the last ServoJ sent by {measured * 1e3:.1f} ms times the "
+              f"commanded speed (safety.tracking_lag_s {configured} s)")  # fmt: skip
+    if measured > configured:
+        guide.say(f"  set safety.tracking_lag_s: {measured:.3f} in your config: the tracking limit grows with it")
+    return {"speed_fraction": BRINGUP_SPEED_FRACTION, "moves": moves, "tracking_lag_s": round(measured, 4),
+            "configured_tracking_lag_s": configured}  # fmt: skip
+
+
+class TrackingLag:
+    """How long the measured joints trail the commands: the least-squares fit of e = lag x v over every joint of
+    every ServoJ, e the measured joints' distance behind the last command sent, v that command's velocity, as
+    the servo loop's tracking check sees them just before it sends the next one."""
+
+    MOVING_RAD_S = 0.01  # slower joints say nothing about the lag
+
+    def __init__(self, servo_period_s: float):
+        self.servo_period_s = servo_period_s
+        self._error_velocity = self._velocity_squared = 0.0
+        self.restart()
+
+    def restart(self) -> None:
+        """A new move: its first ServoJ has no velocity to compare with."""
+        self._last = self._before = None
+
+    def sample(self, q_next: np.ndarray, q_measured: np.ndarray) -> None:
+        if self._last is not None and self._before is not None:
+            velocity = (self._last - self._before) / self.servo_period_s
+            moving = np.abs(velocity) > self.MOVING_RAD_S
+            error = (self._last - np.asarray(q_measured))[moving]
+            self._error_velocity += float(error @ velocity[moving])
+            self._velocity_squared += float(velocity[moving] @ velocity[moving])
+        self._last, self._before = np.asarray(q_next, dtype=float), self._last
+
+    def seconds(self) -> float:
+        if self._velocity_squared == 0.0:
+            raise StepFailed("no joint moved: the tracking lag cannot be measured")
+        return max(0.0, self._error_velocity / self._velocity_squared)
 
 
 def step_servoj_t(arm, cfg: Config, guide: Guide) -> dict:

@@ -9,6 +9,7 @@ SETUP_QUEUE_AHEAD are queued. A controller that keeps time (the real one) never 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,14 +20,18 @@ SETUP_QUEUE_AHEAD = 4
 PACING_TIMEOUT_S = 1.0  # longer than this behind: let the driver's lag check report it
 
 
-def move_paced(cfg: Config, arm, kinematics, goal: np.ndarray, speed_fraction: float = SETUP_SPEED_FRACTION):
-    """Move the arm from its measured joints to ``goal`` at ``speed_fraction`` of the limits."""
+def move_paced(cfg: Config, arm, kinematics, goal: np.ndarray, speed_fraction: float = SETUP_SPEED_FRACTION,
+               before_send: Callable[[np.ndarray], None] | None = None):  # fmt: skip
+    """Move the arm from its measured joints to ``goal`` at ``speed_fraction`` of the limits; ``before_send(q)`` is
+    called as each ServoJ is about to go out (bring-up measures the tracking lag with it)."""
     r = cfg.robot
 
     def send(q):
         deadline = time.monotonic() + PACING_TIMEOUT_S
         while arm.queue_lag() > SETUP_QUEUE_AHEAD and time.monotonic() < deadline:
             time.sleep(r.servo_period_s / 2)
+        if before_send is not None:
+            before_send(q)
         arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
 
     return move_to_joints(cfg, arm.state().q_rad, goal, send, kinematics, speed_fraction=speed_fraction)

@@ -266,11 +266,11 @@ class Controller:
         """A slow set-up move with the watchdogs and the stop request checked every period."""
         self._stop_base, self._stop_now_base = stop_base, int(self.ex["stop_now_seq"])
         r = self.cfg.robot
-        last_sent = [None]
+        last_sent = [None, None]  # the last ServoJ sent, the one before it
 
         def send(q):
             self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
-            last_sent[0] = q
+            last_sent[:] = [q, last_sent[0]]
 
         def should_stop() -> str | None:
             self.heartbeat()
@@ -283,7 +283,9 @@ class Controller:
             except (ConnectionError, StaleFeedbackError) as exc:
                 return str(exc)
             self.publish_state(state)
-            reason = controller_fault(state, last_sent[0], self.cfg.safety.max_tracking_error_rad)
+            last, before = last_sent
+            velocity = None if before is None else (last - before) / r.servo_period_s
+            reason = controller_fault(state, last, self.cfg.safety, velocity)
             if reason:
                 return reason
             request = self.stop_requested()

@@ -35,13 +35,14 @@ from drivers.dobot.protocol import MODE_ENABLE, MODE_RUNNING, DobotError
 BRAKE_TIMEOUT_S = 3.0
 OVERRUN_PERIODS = 1.5
 REST_SPEED_RAD_S = 1e-3
+TRACKING_ERROR_CAP_RAD = 0.2  # the speed-scaled tracking limit never grows past this
 
 
-def controller_fault(state, last_command, max_tracking_error_rad: float) -> str | None:
+def controller_fault(state, last_command, safety, commanded_velocity=None) -> str | None:
     """Why nothing may be streamed to the arm in this state, or None: E-stop, collision, error,
     protective stop, a mode other than enabled or running (drag mode included), or the measured joints
-    too far from the last command sent (``last_command`` None: nothing sent yet)."""
-    return mode_fault(state) or tracking_fault(state, last_command, max_tracking_error_rad)
+    too far from the last command sent (``last_command`` None: nothing sent yet; see :func:`tracking_fault`)."""
+    return mode_fault(state) or tracking_fault(state, last_command, safety, commanded_velocity)
 
 
 def mode_fault(state) -> str | None:
@@ -59,14 +60,30 @@ def mode_fault(state) -> str | None:
     return None
 
 
-def tracking_fault(state, last_command, max_tracking_error_rad: float) -> str | None:
-    """The measured joints too far from the last command sent, or None (``last_command`` None: nothing sent)."""
-    if last_command is not None:
-        error = np.abs(np.asarray(state.q_rad) - last_command)
-        if error.max() > max_tracking_error_rad:
-            j = int(error.argmax())
-            return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
-                    f"(limit {max_tracking_error_rad} rad)")  # fmt: skip
+def tracking_limits(safety, commanded_velocity=None) -> np.ndarray:
+    """Each joint's tracking-error limit: ``safety.tracking_lag_s`` times its commanded speed (rad/s; None: at rest)
+    plus ``safety.max_tracking_error_rad``, capped at ``TRACKING_ERROR_CAP_RAD`` (or the at-rest limit, if higher).
+    A fixed limit that fits at rest trips at full speed, where the arm trails its command by the lag times the
+    speed (1.57 rad/s over 64 ms of queued ServoJ, feedback age and servo lag is the whole 0.1 rad)."""
+    at_rest = safety.max_tracking_error_rad
+    if commanded_velocity is None:
+        return np.full(6, at_rest)
+    scaled = safety.tracking_lag_s * np.abs(np.asarray(commanded_velocity, dtype=float)) + at_rest
+    return np.minimum(scaled, max(TRACKING_ERROR_CAP_RAD, at_rest))
+
+
+def tracking_fault(state, last_command, safety, commanded_velocity=None) -> str | None:
+    """The measured joints too far from the last command sent (see :func:`tracking_limits`), or None
+    (``last_command`` None: nothing sent). A pushed or blocked arm trips it at any speed."""
+    if last_command is None:
+        return None
+    error = np.abs(np.asarray(state.q_rad) - last_command)
+    allowed = tracking_limits(safety, commanded_velocity)
+    if np.any(error > allowed):
+        j = int(np.argmax(error - allowed))
+        speed = 0.0 if commanded_velocity is None else abs(float(commanded_velocity[j]))
+        return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
+                f"(limit {allowed[j]:.3f} rad at {speed:.2f} rad/s commanded)")  # fmt: skip
     return None
 
 
@@ -119,6 +136,7 @@ class ServoLoop:
         self.poll_stop = None  # called first thing every tick: a stop asked for elsewhere takes effect this tick
         self._pending: np.ndarray | None = None  # computed and checked, to be sent at the next tick
         self._last_sent: np.ndarray | None = None
+        self._sent_before_last: np.ndarray | None = None
         self._cut_braking = threading.Event()
         self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
@@ -162,12 +180,18 @@ class ServoLoop:
             return c.handle.model_actions[c.index :]
 
     # ---------------------------------------------------------------- the loop
+    def _commanded_velocity(self) -> np.ndarray | None:
+        """The joint velocity of the last ServoJ sent (from the one before it), None before two were sent."""
+        if self._last_sent is None or self._sent_before_last is None:
+            return None
+        return (self._last_sent - self._sent_before_last) / self.cfg.robot.servo_period_s
+
     def _check_watchdogs(self):
         state = self.arm.state()  # raises on stale or lost feedback
         reason = mode_fault(state)
         if reason:
             raise Fault(reason)
-        reason = tracking_fault(state, self._last_sent, self.cfg.safety.max_tracking_error_rad)
+        reason = tracking_fault(state, self._last_sent, self.cfg.safety, self._commanded_velocity())
         if reason:
             # The arm is not where its command is (pushed, blocked): braking along the plan would drag it back
             # to the command at the controller's speed; Stop() where it is instead.
@@ -349,7 +373,7 @@ class ServoLoop:
                 self._check_released_targets()
                 sent, self._pending = self._pending, None
                 self._send(sent)
-                self._last_sent = sent
+                self._sent_before_last, self._last_sent = self._last_sent, sent
                 self.tick_q_command.append(sent)
                 # Due or not is judged on the tick's scheduled time, not on when the sleep woke up: an action due
                 # exactly at a tick (every 4th at 20 Hz and 8 ms) would otherwise start there or one tick later by
@@ -401,7 +425,7 @@ class ServoLoop:
             state = self.arm.state()
         except (StaleFeedbackError, ConnectionError):
             return ""
-        reason = controller_fault(state, None, self.cfg.safety.max_tracking_error_rad)
+        reason = controller_fault(state, None, self.cfg.safety)
         return f"{reason}; " if reason else ""
 
     def _controlled_stop(self) -> None:
