@@ -12,6 +12,7 @@ every velocity limit here and every velocity, acceleration and jerk limit of the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,57 +71,68 @@ class SafetyChecker:
         self.limits = limits
         self.kinematics = kinematics
         self.period_s = period_s
-        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (command, tool position): one fk per cycle
+        self._last: tuple[list, np.ndarray] | None = None  # (command, tool position): one fk per cycle
         self._points: tuple | None = None  # (command, tool, links) of the last command checked
         self._allowed_step = limits.max_velocity_rad_s * period_s * STEP_TOLERANCE
         self._floor_z = limits.table_z_m + limits.link_clearance_m
+        # The same limits as plain floats, for the per-tick comparisons.
+        self._lower, self._upper = limits.lower_rad.tolist(), limits.upper_rad.tolist()
+        self._allowed_step_values = self._allowed_step.tolist()
+        self._box_min, self._box_max = limits.workspace_min_m.tolist(), limits.workspace_max_m.tolist()
+        self._max_tool_speed = limits.max_tool_speed_m_s * STEP_TOLERANCE
 
     def check(self, q_cmd: np.ndarray, q_prev: np.ndarray | None, braking: bool = False) -> None:
         """Raise SafetyViolation unless ``q_cmd`` may be sent after ``q_prev``; ``braking``: the command is part
-        of a stop, for which the tool-speed limit is not enforced (every other check is)."""
-        lim = self.limits
+        of a stop, for which the tool-speed limit is not enforced (every other check is). Every servo tick runs
+        it: the checks compare plain floats (numpy's per-call cost outweighs six values), and a message is worked
+        out only when one fails."""
         q = np.asarray(q_cmd, dtype=float)
-        if q.shape != (6,) or not np.isfinite(q).all():
-            raise SafetyViolation(f"command is not 6 finite joint values: {q}")
-        out = (q < lim.lower_rad) | (q > lim.upper_rad)
-        if out.any():
-            j = int(np.argmax(out))
-            raise SafetyViolation(
-                f"joint{j + 1} command {q[j]:.4f} rad outside [{lim.lower_rad[j]:.4f}, {lim.upper_rad[j]:.4f}]"
-            )
+        values = q.tolist() if q.shape == (6,) else None
+        # NaN compares false: the limits' comparison refuses non-finite values too (named as such below).
+        if values is None or not all(lo <= v <= hi for lo, v, hi in zip(self._lower, values, self._upper)):
+            raise SafetyViolation(self._joint_violation(q))
         position, links = self.kinematics.points(q)
         kept = q.copy()
         self._points = (kept, position, links)
         reason = self._place_violation(position, links)
         if reason:
             raise SafetyViolation(reason)
-        last, self._last = self._last, (kept, position)
+        last, self._last = self._last, (values, position)
         if q_prev is None:
             return
-        step = np.abs(q - q_prev)
-        allowed = self._allowed_step
-        if (step > allowed).any():
+        previous = np.asarray(q_prev, dtype=float).tolist()
+        if not all(abs(v - p) <= a for v, p, a in zip(values, previous, self._allowed_step_values)):
+            step, allowed = np.abs(q - np.asarray(previous)), self._allowed_step
             j = int(np.argmax(step / allowed))
             raise SafetyViolation(
                 f"joint{j + 1} step {step[j]:.5f} rad in one {self.period_s * 1e3:.1f} ms cycle exceeds "
                 f"{allowed[j]:.5f} rad (velocity limit)"
             )
-        prev_position = last[1] if last is not None and (last[0] == q_prev).all() else None
-        if prev_position is None:
-            prev_position = self.kinematics.fk(q_prev).translation
-        speed = np.linalg.norm(position - prev_position) / self.period_s
-        if speed > lim.max_tool_speed_m_s * STEP_TOLERANCE and not braking:
-            raise SafetyViolation(f"tool speed {speed:.3f} m/s exceeds {lim.max_tool_speed_m_s} m/s")
+        if last is not None and last[0] == previous:
+            prev_position = last[1]
+        else:
+            prev_position = self.kinematics.fk(previous).translation
+        speed = math.dist(position.tolist(), prev_position.tolist()) / self.period_s
+        if speed > self._max_tool_speed and not braking:
+            raise SafetyViolation(f"tool speed {speed:.3f} m/s exceeds {self.limits.max_tool_speed_m_s} m/s")
+
+    def _joint_violation(self, q: np.ndarray) -> str:
+        """Why ``q`` fails the first check of :meth:`check`: not 6 finite values, or a joint outside its limits."""
+        lim = self.limits
+        if q.shape != (6,) or not np.isfinite(q).all():
+            return f"command is not 6 finite joint values: {q}"
+        j = int(np.argmax((q < lim.lower_rad) | (q > lim.upper_rad)))
+        return f"joint{j + 1} command {q[j]:.4f} rad outside [{lim.lower_rad[j]:.4f}, {lim.upper_rad[j]:.4f}]"
 
     def _place_violation(self, position: np.ndarray, links: np.ndarray) -> str | None:
-        lim = self.limits
-        if (position < lim.workspace_min_m).any() or (position > lim.workspace_max_m).any():
+        (x, y, z), (lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z) = position.tolist(), self._box_min, self._box_max
+        if not (lo_x <= x <= hi_x and lo_y <= y <= hi_y and lo_z <= z <= hi_z):
             return f"tool position {np.round(position, 4).tolist()} m outside the workspace box"
-        floor = self._floor_z
-        low = links[:, 2] < floor
-        if low.any():
-            name = list(LINK_POINTS)[int(np.argmax(low))]
-            return (f"{name} at z {links[int(np.argmax(low)), 2]:.4f} m, below the table ({lim.table_z_m} m) "
+        heights = links[:, 2].tolist()
+        if min(heights) < self._floor_z:
+            k = next(k for k, h in enumerate(heights) if h < self._floor_z)
+            lim = self.limits
+            return (f"{list(LINK_POINTS)[k]} at z {heights[k]:.4f} m, below the table ({lim.table_z_m} m) "
                     f"plus {lim.link_clearance_m} m clearance")  # fmt: skip
         return None
 
@@ -133,7 +145,7 @@ class SafetyChecker:
         if braking is None:
             return None
         cached = self._points
-        if cached is not None and np.array_equal(cached[0], q_now):
+        if cached is not None and cached[0].tobytes() == np.asarray(q_now, dtype=float).tobytes():
             tool, links = cached[1:]
         else:
             tool, links = self.kinematics.points(q_now)
@@ -149,6 +161,7 @@ class SafetyChecker:
 
     def _clearance(self, tool: np.ndarray, links: np.ndarray) -> float:
         """How far the tool is from the box's faces and the links from the table's clearance, the nearest."""
+        (x, y, z), (lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z) = tool.tolist(), self._box_min, self._box_max
+        box = min(x - lo_x, y - lo_y, z - lo_z, hi_x - x, hi_y - y, hi_z - z)
         lim = self.limits
-        box = min(float((tool - lim.workspace_min_m).min()), float((lim.workspace_max_m - tool).min()))
-        return min(box, float(links[:, 2].min() - lim.table_z_m - lim.link_clearance_m))
+        return min(box, min(links[:, 2].tolist()) - lim.table_z_m - lim.link_clearance_m)

@@ -90,8 +90,10 @@ class ServoStreamer:
         self._inp.max_acceleration = np.asarray(max_acceleration, dtype=float)
         self._inp.max_jerk = np.asarray(max_jerk, dtype=float)
         jerk, acceleration = np.asarray(max_jerk, dtype=float), np.asarray(max_acceleration, dtype=float)
-        self._inverse_jerk, self._half_inverse_jerk = 1.0 / jerk, 0.5 / jerk  # the braking margin's quick bound
-        self._inverse_acceleration, self._ramp_s = 1.0 / acceleration, acceleration / jerk
+        self._half_inverse_jerk = 0.5 / jerk  # what a joint's acceleration still adds to its speed: a|a| / 2J
+        # The braking margin's quick bound, joint by joint as plain floats: 1/2J, 1/J, 1/A and A/J.
+        self._braking_constants = tuple(x.tolist() for x in (0.5 / jerk, 1.0 / jerk, 1.0 / acceleration,
+                                                              acceleration / jerk))  # fmt: skip
         brake = self._brake_inp
         brake.max_velocity, brake.max_acceleration = self._inp.max_velocity, self._inp.max_acceleration
         brake.max_jerk = self._inp.max_jerk
@@ -342,33 +344,31 @@ class ServoStreamer:
         the joints of those ticks (from now: one period apart, the last at the plan's end, then ``PASSING_STEPS``
         more at the end velocity). Where a tick is still speeding a joint up, the speed that joint is committed
         to (:meth:`_tool_speed_now`) counts too: a new target may take over at any tick, and a plan from there
-        could not avoid it. Runs on every plan: a plain loop, as numpy's per-call cost outweighs a dozen rows."""
+        could not avoid it. Runs on every plan: the ticks' joints are sampled first and handled as arrays, so that
+        what is left per tick is Ruckig's sample and one FK."""
         dt, duration, tool, at_time = self.servo_period_s, trajectory.duration, self._tool_position, trajectory.at_time
-        half_inverse_jerk = self._half_inverse_jerk
         steps = int(duration / dt)
         times = [k * dt for k in range(1, steps + 1) if k * dt < duration]
         times.append(duration)
-        ticks, peak = [np.asarray(self._inp.current_position)], 0.0
-        previous = tool(ticks[0])
-        for t in times:
-            q, v, a = (np.asarray(x) for x in at_time(t)[:3])
-            position = tool(q)
-            step = position - previous
-            peak = max(peak, float(step @ step))
-            added = a * np.abs(a) * half_inverse_jerk
-            if np.abs(added).max() > COMMITTED_SPEED_TOLERANCE:
-                step = tool(q + (v + added) * dt) - position
+        samples = [at_time(t) for t in times]
+        q = np.array([sample[0] for sample in samples])
+        v = np.array([sample[1] for sample in samples])
+        a = np.array([sample[2] for sample in samples])
+        passing = [q[-1] + v[-1] * dt]  # the last sample is at the plan's end: its velocity is the end velocity
+        for _ in range(PASSING_STEPS - 1):
+            passing.append(passing[-1] + v[-1] * dt)
+        ticks = np.vstack([np.asarray(self._inp.current_position, dtype=float), q, passing])
+        positions = np.array([tool(tick) for tick in ticks])
+        moved = np.diff(positions, axis=0)
+        peak = float(np.einsum("ij,ij->i", moved, moved).max())
+        added = a * np.abs(a) * self._half_inverse_jerk
+        speeding_up = np.flatnonzero(np.abs(added).max(axis=1) > COMMITTED_SPEED_TOLERANCE)
+        if speeding_up.size:
+            committed = q[speeding_up] + (v[speeding_up] + added[speeding_up]) * dt
+            for k, joints in zip(speeding_up.tolist(), committed):
+                step = tool(joints) - positions[k + 1]
                 peak = max(peak, float(step @ step))
-            ticks.append(q)
-            previous = position
-        end_velocity = np.asarray(at_time(duration)[1])
-        for _ in range(PASSING_STEPS):
-            ticks.append(ticks[-1] + end_velocity * dt)
-            position = tool(ticks[-1])
-            step = position - previous
-            peak = max(peak, float(step @ step))
-            previous = position
-        return peak**0.5 / dt, np.array(ticks)
+        return peak**0.5 / dt, ticks
 
     def _pass_through_velocity(self, following: np.ndarray | None) -> np.ndarray:
         """The velocity to pass the current target with, within the velocity limits: a Catmull-Rom spline's,
@@ -454,8 +454,8 @@ class ServoStreamer:
         """The stop that would start from the current state, within the stream's limits (None when already at
         rest). Valid until the next call: it reuses one Ruckig input and trajectory."""
         inp = self._inp
-        velocity, acceleration = np.asarray(inp.current_velocity), np.asarray(inp.current_acceleration)
-        if np.all(np.abs(velocity) < 1e-9) and np.all(np.abs(acceleration) < 1e-9):
+        velocity, acceleration = inp.current_velocity, inp.current_acceleration  # lists: a test per value is cheaper
+        if all(abs(v) < 1e-9 for v in velocity) and all(abs(a) < 1e-9 for a in acceleration):
             return None
         return BrakingStop(self, np.asarray(inp.current_position), velocity, acceleration)
 
@@ -471,15 +471,22 @@ class BrakingStop:
     limited deceleration of each joint on its own): never shorter than Ruckig's, which is the fastest such
     stop, and computed without Ruckig. :meth:`travel` and :meth:`path` ask Ruckig for the stop itself."""
 
-    def __init__(self, streamer: ServoStreamer, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray):
+    def __init__(self, streamer: ServoStreamer, position: np.ndarray, velocity, acceleration):
+        """``velocity`` and ``acceleration``: six values each (arrays or lists). Built every servo tick: the bound
+        is worked out on plain floats, joint by joint (numpy's per-call cost outweighs six values)."""
         self._streamer = streamer
-        self._position, self._velocity, self._acceleration = position, velocity, acceleration
-        speed, a = np.abs(velocity), np.abs(acceleration)
-        self._peak_speed = speed + a * a * streamer._half_inverse_jerk
-        # The always-possible stop: the acceleration ramps to zero (|a|/J), then from at most the peak speed v a
-        # jerk-limited deceleration takes v/A + A/J (2 sqrt(v/J) when v <= A^2/J, never more than v/A + A/J).
-        per_joint = a * streamer._inverse_jerk + self._peak_speed * streamer._inverse_acceleration
-        self.duration_bound_s = float((per_joint + streamer._ramp_s).max()) * QUICK_BOUND_SLACK
+        self._position = position
+        self._velocity, self._acceleration = np.asarray(velocity, dtype=float), np.asarray(acceleration, dtype=float)
+        half_inverse_jerk, inverse_jerk, inverse_acceleration, ramp = streamer._braking_constants
+        peak, longest = [], 0.0
+        for j, (v, a) in enumerate(zip(self._velocity.tolist(), self._acceleration.tolist())):
+            a = abs(a)
+            peak.append(abs(v) + a * a * half_inverse_jerk[j])
+            # The always-possible stop: the acceleration ramps to zero (|a|/J), then from at most the peak speed v
+            # a jerk-limited deceleration takes v/A + A/J (2 sqrt(v/J) when v <= A^2/J, never more than v/A + A/J).
+            longest = max(longest, a * inverse_jerk[j] + peak[j] * inverse_acceleration[j] + ramp[j])
+        self._peak_speed = np.array(peak)
+        self.duration_bound_s = longest * QUICK_BOUND_SLACK
         self.quick_travel = self._peak_speed * self.duration_bound_s
         self._trajectory: Trajectory | None = None
 

@@ -74,17 +74,27 @@ def tracking_limits(safety, commanded_velocity=None) -> np.ndarray:
 
 def tracking_fault(state, last_command, safety, commanded_velocity=None) -> str | None:
     """The measured joints too far from the last command sent (see :func:`tracking_limits`), or None
-    (``last_command`` None: nothing sent). A pushed or blocked arm trips it at any speed."""
+    (``last_command`` None: nothing sent). A pushed or blocked arm trips it at any speed. Every servo tick
+    runs it: the test compares plain floats (the limits' arithmetic as :func:`tracking_limits` does it), and
+    the message is worked out only when a joint is over."""
     if last_command is None:
+        return None
+    measured, sent = np.asarray(state.q_rad, dtype=float).tolist(), np.asarray(last_command, dtype=float).tolist()
+    at_rest = safety.max_tracking_error_rad
+    if commanded_velocity is None:
+        within = all(abs(m - c) <= at_rest for m, c in zip(measured, sent))
+    else:
+        lag, cap = safety.tracking_lag_s, max(TRACKING_ERROR_CAP_RAD, at_rest)
+        velocity = np.asarray(commanded_velocity, dtype=float).tolist()
+        within = all(abs(m - c) <= min(lag * abs(v) + at_rest, cap) for m, c, v in zip(measured, sent, velocity))
+    if within:
         return None
     error = np.abs(np.asarray(state.q_rad) - last_command)
     allowed = tracking_limits(safety, commanded_velocity)
-    if np.any(error > allowed):
-        j = int(np.argmax(error - allowed))
-        speed = 0.0 if commanded_velocity is None else abs(float(commanded_velocity[j]))
-        return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
-                f"(limit {allowed[j]:.3f} rad at {speed:.2f} rad/s commanded)")  # fmt: skip
-    return None
+    j = int(np.argmax(error - allowed))
+    speed = 0.0 if commanded_velocity is None else abs(float(commanded_velocity[j]))
+    return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
+            f"(limit {allowed[j]:.3f} rad at {speed:.2f} rad/s commanded)")  # fmt: skip
 
 
 class Fault(RuntimeError):
