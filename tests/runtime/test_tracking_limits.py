@@ -51,3 +51,11 @@ def test_the_limit_is_the_lag_times_the_commanded_speed_plus_the_at_rest_one_cap
     measured = HOME + np.array(error)
     reason = tracking_fault(arm_at(measured), HOME, s, np.array(velocity))
     assert (reason is not None) == bool(np.any(np.abs(measured - HOME) > allowed))
+
+
+def test_a_measured_joint_that_is_not_a_number_is_a_tracking_error():
+    """Feedback with a NaN joint says nothing of where the arm is: it is never within the limit."""
+    garbled = HOME.copy()
+    garbled[4] = np.nan
+    for velocity in (None, np.zeros(6), np.full(6, FULL_SPEED)):
+        assert "tracking error: joint 5 is nan rad" in tracking_fault(arm_at(garbled), HOME, SIM_SAFETY, velocity)
