@@ -24,6 +24,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -54,6 +55,13 @@ class FeedbackClient:
         self._read_lock = threading.Lock()  # one reader of the socket at a time: the thread or refresh()
         self._buffer = bytearray()
         self._kernel_stamps = False
+        self._listeners: list[Callable[[np.void], None]] = []
+
+    def add_listener(self, listener: Callable[[np.void], None]) -> None:
+        """Call ``listener(record)`` with every valid packet, in the order they arrived, from whichever thread reads
+        it (the client's own, or a caller of :meth:`refresh`). For what must not be missed between two reads of
+        :meth:`latest`: packets wait in the socket while this process is busy, and are all seen when read."""
+        self._listeners.append(listener)
 
     def start(self) -> FeedbackClient:
         self.stop()
@@ -179,6 +187,8 @@ class FeedbackClient:
                 del buffer[: self._resync_offset(buffer)]
                 continue
             del buffer[: p.PACKET_SIZE]
+            for listener in self._listeners:
+                listener(record)
             with self._fresh:
                 self._latest, self._received_ns = record.copy(), received_ns
                 self.packets += 1

@@ -108,3 +108,40 @@ def test_a_recorder_s_observation_is_the_arm_at_the_frame_s_time_not_the_newest_
         newest_error.append(np.linalg.norm([newest[n] - v for n, v in zip(("x_m", "y_m", "z_m"), x)]))
     assert max(newest_error) > 5e-4  # sampled whenever the loop ran: up to 8 ms behind at up to 0.16 m/s
     assert max(at_frame) < 2e-4, np.round(np.array(at_frame) * 1000, 3)
+
+
+def test_a_jaw_press_while_the_teleoperator_waits_for_the_gil_is_still_a_press(tmp_path):
+    """A press is seen in every packet it spans, however late the packets are read: a process busy elsewhere (LeRobot
+    writing a frame) must not turn a 150 ms press into none. The mock runs in its own process, so its packets keep
+    coming while this one holds the GIL."""
+    import sys
+
+    from drivers.dobot.dashboard import DashboardClient
+    from drivers.mock.process import MockProcess
+
+    script = HandScript(translation_m=(0.0, 0.0, 0.0), rotation_rad=0.0, duration_s=1.0, delay_s=0.1,
+                        jaw_presses_s=(0.5,))  # fmt: skip
+    cfg = load_config(CONFIG_DIR / "sim.yaml")
+    mock = MockProcess(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad), hand=script)).start()
+    dashboard = DashboardClient("127.0.0.1", mock.dashboard_port, 2.0, 2.0)
+    teleop = Nova2Drag(Nova2DragConfig(calibration_dir=tmp_path, feedback_port=mock.feedback_port))
+    interval = sys.getswitchinterval()
+    try:
+        dashboard.connect()
+        teleop.connect()
+        dashboard.request("EnableRobot()")
+        dashboard.request("StartDrag()")
+        started = time.monotonic()
+        time.sleep(0.4)
+        sys.setswitchinterval(5.0)  # no other thread of this process runs until this one waits
+        while time.monotonic() < started + 0.9:  # over the whole press (0.5 to 0.65 s)
+            pass
+        sys.setswitchinterval(interval)
+        time.sleep(0.5)
+        assert teleop.presses == 1 and teleop.get_action()["gripper"] == 0.0
+    finally:
+        sys.setswitchinterval(interval)
+        if teleop.is_connected:
+            teleop.disconnect()
+        dashboard.close()
+        mock.stop()

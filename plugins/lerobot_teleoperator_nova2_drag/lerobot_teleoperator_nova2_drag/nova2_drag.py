@@ -5,7 +5,8 @@ several clients) and commands nothing. Its action is the pose the hand holds the
 action names (``--robot.type=dobot_nova2``): FK of the measured joints (QActual) with the config's tool
 offset, base frame, m and axis-angle rad (the joints in rad for a joint layout), plus the gripper command,
 which the arm's jaw button toggles (open <-> closed on each press: a rising edge of the feedback's jaw
-button signal, watched on every 8 ms packet so that a short press is not missed).
+button signal, seen in every 8 ms packet as the feedback client reads it, so that a short press is not missed
+even when this process was busy and the packets waited in the socket).
 
 The robot side enters and leaves drag mode itself (``DobotNova2Config(drag=True)``: StartDrag() after
 enabling with the payload, StopDrag() on disconnect) and commands only the gripper while dragging, so
@@ -13,8 +14,6 @@ enabling with the payload, StopDrag() on disconnect) and commands only the gripp
 """
 
 from __future__ import annotations
-
-import threading
 
 import numpy as np
 from lerobot.teleoperators.teleoperator import Teleoperator
@@ -50,8 +49,7 @@ class Nova2Drag(Teleoperator):
         self.feedback: FeedbackClient | None = None
         self.gripper = float(config.initial_gripper)
         self.presses = 0
-        self._watcher: threading.Thread | None = None
-        self._closing = threading.Event()
+        self._jaw: int | None = None  # the jaw button in the last packet (None: no packet yet)
 
     @property
     def action_features(self) -> dict:
@@ -79,32 +77,25 @@ class Nova2Drag(Teleoperator):
         if self.is_connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         r = self.deployment.robot
-        self.feedback = FeedbackClient(r.address, r.feedback_port, self.config.stale_s, r.connect_timeout_s).start()
+        self.feedback = FeedbackClient(r.address, r.feedback_port, self.config.stale_s, r.connect_timeout_s)
+        self._jaw = None
+        self.feedback.add_listener(self._on_packet)
+        self.feedback.start()
         try:
-            record = self.feedback.wait_for_packet(CONNECT_TIMEOUT_S)
+            self.feedback.wait_for_packet(CONNECT_TIMEOUT_S)
         except BaseException:
             self.feedback.stop()
             self.feedback = None
             raise
-        self._closing.clear()
-        self._watcher = threading.Thread(target=self._watch_jaw, args=(int(record["JawButtonSignal"]),), daemon=True,
-                                         name="nova2-drag-jaw")  # fmt: skip
-        self._watcher.start()
 
-    def _watch_jaw(self, last: int) -> None:
-        """Each press of the jaw button (a rising edge: a level or a pulse alike) toggles the gripper command."""
-        while not self._closing.is_set():
-            try:
-                record = self.feedback.wait_for_packet(0.2)
-            except (TimeoutError, ConnectionError):
-                if self.feedback is None or self.feedback.lost_reason:
-                    return
-                continue
-            pressed = int(record["JawButtonSignal"])
-            if pressed and not last:
-                self.gripper = 0.0 if self.gripper >= 0.5 else 1.0
-                self.presses += 1
-            last = pressed
+    def _on_packet(self, record) -> None:
+        """Each press of the jaw button (a rising edge: a level or a pulse alike) toggles the gripper command; a
+        button already held in the first packet is not a press."""
+        pressed = int(record["JawButtonSignal"])
+        if pressed and self._jaw == 0:
+            self.gripper = 0.0 if self.gripper >= 0.5 else 1.0
+            self.presses += 1
+        self._jaw = pressed
 
     def joints(self) -> np.ndarray:
         """The measured joints (rad) of the newest valid packet; raises when the feedback is lost or stale."""
@@ -128,8 +119,5 @@ class Nova2Drag(Teleoperator):
     def disconnect(self) -> None:
         if not self.is_connected:
             raise DeviceNotConnectedError(f"{self} is not connected")
-        self._closing.set()
         self.feedback.stop()
-        if self._watcher is not None:
-            self._watcher.join(timeout=1.0)
-        self.feedback, self._watcher = None, None
+        self.feedback = None
