@@ -128,9 +128,10 @@ def test_each_watchdog_fires_and_stops_the_arm(tmp_path, name):
 
 
 def test_dropped_dashboard_is_reported_and_reconnected_only_to_send_stop(tmp_path):
-    result, snapshot = run_episode(
-        tmp_path, sim_cfg(), seconds=6.0, fault=lambda w, hw, r: w.mock.call("drop_dashboard")
-    )
+    # The gripper's status allowance raised (sim: 0.5 s): this test is about the dashboard, and a fresh clone's run
+    # once ended it on "no status PDO for 0.52 s" from the in-process gripper before the drop was reported.
+    cfg = sim_cfg(**{"gripper.reply_timeout_s": 2.0})
+    result, snapshot = run_episode(tmp_path, cfg, seconds=6.0, fault=lambda w, hw, r: w.mock.call("drop_dashboard"))
     assert "connection lost" in result.stop_reason and result.faulted and result.duration_s < 5.0
     assert "Stop() not delivered" not in result.stop_reason
     assert snapshot["commands"][-1] == "Stop()"  # the one command sent on the new connection
