@@ -204,6 +204,9 @@ class ServoStreamer:
         at the target would pass the path check: the arm braked at action U-1 where vanilla does not."""
         if self._holding or self._passing or self._target is None:
             return False
+        following = np.asarray(following, dtype=float)
+        if following.shape != (DOFS,) or not np.all(np.isfinite(following)):
+            return False  # not an action to pass towards: the plan being followed was checked when it was made
         elapsed = self._segment_steps * self.servo_period_s
         remaining = self._segment_s - elapsed
         latest = max(remaining, self._plan_end_s - elapsed) + self.servo_period_s

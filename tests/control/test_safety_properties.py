@@ -143,3 +143,12 @@ def test_a_chunk_from_an_arm_just_below_the_planning_limit_is_planned_not_refuse
     ):  # fmt: skip
         run = example(chunks, start, scale)(run)
     settings(phases=[Phase.explicit], database=None, deadline=None)(run)()
+
+
+def test_a_non_finite_following_action_keeps_the_plan_within_the_limits():
+    """Hypothesis's falsifying example in a fresh clone's run: a NaN following handed mid-segment made Ruckig
+    refuse its input (ValueError) instead of the plan being kept."""
+    from app.benches.safety import hand_over_holds_the_limits
+
+    segments = [(np.zeros(6), None, 0), (np.array([0.0, 0.0, 0.0, -1.0, 0.0, 0.0]), np.full(6, np.nan), 0)]
+    hand_over_holds_the_limits(segments, [0.0, 1.0, 1.0, 0.0, 0.0, 0.0], 1.0)
