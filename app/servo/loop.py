@@ -65,32 +65,29 @@ def tracking_limits(safety, commanded_velocity=None) -> np.ndarray:
     plus ``safety.max_tracking_error_rad``, capped at ``TRACKING_ERROR_CAP_RAD`` (or the at-rest limit, if higher).
     A fixed limit that fits at rest trips at full speed, where the arm trails its command by the lag times the
     speed (1.57 rad/s over 64 ms of queued ServoJ, feedback age and servo lag is the whole 0.1 rad)."""
+    return np.array(_tracking_limit_values(safety, commanded_velocity))
+
+
+def _tracking_limit_values(safety, commanded_velocity) -> list[float]:
+    """:func:`tracking_limits` as plain floats (the servo tick's test compares six values without numpy)."""
     at_rest = safety.max_tracking_error_rad
     if commanded_velocity is None:
-        return np.full(6, at_rest)
-    scaled = safety.tracking_lag_s * np.abs(np.asarray(commanded_velocity, dtype=float)) + at_rest
-    return np.minimum(scaled, max(TRACKING_ERROR_CAP_RAD, at_rest))
+        return [at_rest] * 6
+    lag, cap = safety.tracking_lag_s, max(TRACKING_ERROR_CAP_RAD, at_rest)
+    return [min(lag * abs(v) + at_rest, cap) for v in np.asarray(commanded_velocity, dtype=float).tolist()]
 
 
 def tracking_fault(state, last_command, safety, commanded_velocity=None) -> str | None:
     """The measured joints too far from the last command sent (see :func:`tracking_limits`), or None
     (``last_command`` None: nothing sent). A pushed or blocked arm trips it at any speed. Every servo tick
-    runs it: the test compares plain floats (the limits' arithmetic as :func:`tracking_limits` does it), and
-    the message is worked out only when a joint is over."""
+    runs it: the test compares plain floats, and the message is worked out only when a joint is over."""
     if last_command is None:
         return None
     measured, sent = np.asarray(state.q_rad, dtype=float).tolist(), np.asarray(last_command, dtype=float).tolist()
-    at_rest = safety.max_tracking_error_rad
-    if commanded_velocity is None:
-        within = all(abs(m - c) <= at_rest for m, c in zip(measured, sent))
-    else:
-        lag, cap = safety.tracking_lag_s, max(TRACKING_ERROR_CAP_RAD, at_rest)
-        velocity = np.asarray(commanded_velocity, dtype=float).tolist()
-        within = all(abs(m - c) <= min(lag * abs(v) + at_rest, cap) for m, c, v in zip(measured, sent, velocity))
-    if within:
+    allowed = _tracking_limit_values(safety, commanded_velocity)
+    if all(abs(m - c) <= limit for m, c, limit in zip(measured, sent, allowed)):
         return None
-    error = np.abs(np.asarray(state.q_rad) - last_command)
-    allowed = tracking_limits(safety, commanded_velocity)
+    error, allowed = np.abs(np.asarray(state.q_rad) - last_command), np.array(allowed)
     j = int(np.argmax(error - allowed))
     speed = 0.0 if commanded_velocity is None else abs(float(commanded_velocity[j]))
     return (f"tracking error: joint {j + 1} is {error[j]:.3f} rad from its command "
