@@ -24,8 +24,9 @@ def test_bringup_runs_end_to_end_on_the_mock_and_writes_its_record(calibrated_co
     assert steps["estop"]["safety_state_pressed"] & 1 == 0 and steps["estop"]["safety_state_released"] & 1 == 1
     assert [m["joint"] for m in steps["joint_moves"]["moves"]] == [1, 2, 3, 4, 5, 6]
     assert all(abs(m["measured_deg"] - 2.0) < 0.2 for m in steps["joint_moves"]["moves"])
-    # the mock's servo lags 10 ms; queued ServoJ and the feedback's age add to what the tracking check sees
-    assert 0.01 <= steps["joint_moves"]["tracking_lag_s"] < 0.1, steps["joint_moves"]["tracking_lag_s"]
+    # The mock's servo lags 10 ms. At the sim's 8 ms period the fit of it gave 8.0-10.7 ms over six bring-ups (a
+    # least-squares estimate, not a bound): half the lag is the floor of a fit that sees it at all.
+    assert 0.005 <= steps["joint_moves"]["tracking_lag_s"] < 0.1, steps["joint_moves"]["tracking_lag_s"]
     assert steps["servoj_t"]["smallest_t_s"] == 0.004  # the sim emulates firmware v4.6
     assert steps["gripper"]["checked"] and steps["gripper"]["status_updates"] >= 3
     assert not list(calibrated_copy.calibration_dir.glob(".*"))  # written atomically: no temporary left behind

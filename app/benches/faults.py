@@ -284,7 +284,13 @@ def run_fault_episode(args) -> int:
 
 
 def controller_children(pid: int) -> list[int]:
-    """The controller processes (spawned children) of the main process ``pid``."""
+    """The controller processes of the main process ``pid``: the children of its fork server."""
+    servers = [child for child, cmdline in child_processes(pid) if b"multiprocessing.forkserver" in cmdline]
+    return [child for server in servers for child, _ in child_processes(server)]
+
+
+def child_processes(pid: int) -> list[tuple[int, bytes]]:
+    """The processes whose parent is ``pid``, with their command lines."""
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -294,8 +300,8 @@ def controller_children(pid: int) -> list[int]:
             cmdline = (entry / "cmdline").read_bytes()
         except (OSError, IndexError, ValueError):
             continue
-        if ppid == pid and b"spawn_main" in cmdline:
-            found.append(int(entry.name))
+        if ppid == pid:
+            found.append((int(entry.name), cmdline))
     return found
 
 

@@ -1,6 +1,6 @@
 """The arm's side in its own process: the controller process and its handle in the main process.
 
-The controller process (``multiprocessing`` spawn context) owns the arm's dashboard and feedback
+The controller process (``multiprocessing`` forkserver context) owns the arm's dashboard and feedback
 connections from connect to close and runs everything that commands the arm: the servo loop of
 an episode (streamer, IK, safety checker, watchdogs, ServoJ; :class:`app.servo.loop.ServoLoop`
 on its main thread) and the slow set-up moves (home pose, calibration). It asks for real-time
@@ -13,7 +13,7 @@ the end of a session out; a stop request in) and, for the rare commands (connect
 mode, a tool output), a pipe. Nothing is pickled per tick.
 
 Failure of either side:
-- main process dies (SIGKILL included): the controller sees its parent change within a servo
+- main process dies (SIGKILL included): the controller sees it exit (its pidfd) within a servo
   period, brakes within the limits while streaming, sends ``Stop()`` and exits;
 - controller dies or hangs (no heartbeat for ``controller.stall_periods`` servo periods while the
   arm moves): the main process's watcher thread notices within that time, SIGKILLs it if it still
@@ -24,8 +24,8 @@ Failure of either side:
 from __future__ import annotations
 
 import multiprocessing as mp
-import multiprocessing.connection
 import os
+import select
 import signal
 import threading
 import time
@@ -46,7 +46,7 @@ from drivers.dobot.arm import STOP_DELIVERY_S, ArmState, NovaArm, StaleFeedbackE
 from drivers.dobot.dashboard import ConnectionLostError, DashboardClient, ReplyTimeoutError
 from drivers.dobot.protocol import DobotError
 
-READY_TIMEOUT_S = 60.0  # spawning re-imports the app (pinocchio, ruckig) in the child
+READY_TIMEOUT_S = 60.0  # the first start also starts the fork server, which imports the app (pinocchio, ruckig)
 JOINT_LOG_EVERY = 4  # the recorder gets every 4th tick's joints (~31 Hz at 8 ms)
 
 # Exceptions that cross the pipe by name (anything else arrives as RuntimeError with its text).
@@ -168,13 +168,14 @@ class Controller:
         self._stop_now_base = 0
         self._offer_base = 0
         self.signalled: str | None = None  # SIGTERM or SIGHUP sent to this process alone
+        self._parent_exit = ExitWatch(parent_pid)
 
     def on_signal(self, signum, _frame) -> None:
         self.signalled = signal.Signals(signum).name
 
     # ------------------------------------------------------------------ liveness and state
     def parent_alive(self) -> bool:
-        return os.getppid() == self.parent_pid
+        return not self._parent_exit.exited()
 
     def heartbeat(self) -> None:
         self.ex["heartbeat_ns"] = time.monotonic_ns()
@@ -401,6 +402,39 @@ class Controller:
             self._stop_and_exit()
 
 
+class ExitWatch:
+    """Whether process ``pid`` has exited, from its pidfd; one that is gone already counts as exited.
+
+    Parent and child watch each other this way: the controller process is a child of the fork server,
+    not of the main process, and the fork server's pipes say nothing once it is gone (a SIGHUP to the
+    terminal's group ends it too) while both processes still run.
+    """
+
+    def __init__(self, pid: int):
+        try:
+            self._pidfd: int | None = os.pidfd_open(pid)
+        except ProcessLookupError:
+            self._pidfd = None
+
+    def exited(self, timeout_s: float = 0.0) -> bool:
+        """Waits up to ``timeout_s`` for the exit."""
+        if self._pidfd is None:
+            return True
+        poll = select.poll()  # one per call: two threads may wait at once (a poll object refuses that)
+        poll.register(self._pidfd, select.POLLIN)
+        return bool(poll.poll(int(timeout_s * 1000)))
+
+    def kill(self) -> None:
+        """SIGKILL through the pidfd: never a later process that reuses the pid."""
+        if not self.exited():
+            signal.pidfd_send_signal(self._pidfd, signal.SIGKILL)
+
+    def close(self) -> None:
+        if self._pidfd is not None:
+            os.close(self._pidfd)
+            self._pidfd = None
+
+
 def controller_main(cfg: Config, exchange_name: str, conn, parent_pid: int) -> None:
     """The controller process's entry point."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle: it asks for the stop
@@ -447,6 +481,7 @@ class ControllerProcess:
         self.realtime_granted = False
         self.dead_reason: str | None = None
         self._proc = None
+        self._exit: ExitWatch | None = None
         self._conn = None
         self._rpc_lock = threading.Lock()
         self._closing = False
@@ -464,11 +499,15 @@ class ControllerProcess:
     def start(self) -> ControllerProcess:
         self.ex = x.Exchange.create(self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
         self.exchange_open = True
-        ctx = mp.get_context("spawn")
+        # Forked from a server that has imported this module once per main process: 0.4-0.7 s less per start
+        # than spawn, which re-imports the app and the main script (LeRobot's, with PyTorch) in every child.
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__])
         self._conn, child_conn = ctx.Pipe()
         self._proc = ctx.Process(target=controller_main, args=(self.cfg, self.ex.name, child_conn, os.getpid()),
                                  name="nova-uad-controller", daemon=True)  # fmt: skip
         self._proc.start()
+        self._exit = ExitWatch(self._proc.pid)
         child_conn.close()
         if not self._conn.poll(READY_TIMEOUT_S):
             self._kill()
@@ -496,10 +535,11 @@ class ControllerProcess:
                 self.call("close", timeout_s=2.0)
             except (ControllerDied, TimeoutError, OSError, EOFError):
                 pass
-        self._proc.join(5.0)
+        self._exit.exited(5.0)
         self._kill()
         if self._watcher is not None:
             self._watcher.join(2.0)
+        self._exit.close()
         self._conn.close()
         with self.publish_lock:
             self.exchange_open = False
@@ -507,9 +547,9 @@ class ControllerProcess:
         self._proc = None
 
     def _kill(self) -> None:
-        if self._proc is not None and self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(2.0)
+        if self._proc is not None and not self._exit.exited():
+            self._exit.kill()
+            self._exit.exited(2.0)
 
     # ------------------------------------------------------------------ commands
     def call(self, name: str, *args, timeout_s: float | None = None):
@@ -533,7 +573,7 @@ class ControllerProcess:
                     elif isinstance(exc, KeyboardInterrupt):
                         self.stop_now()
                     continue
-                if self.dead_reason is not None or not self._proc.is_alive():
+                if self.dead_reason is not None or self._exit.exited():
                     raise ControllerDied(self.dead_reason or "the controller process exited")
                 if deadline is not None and time.monotonic() > deadline:
                     raise TimeoutError(f"controller process: no answer to {name} within {timeout_s} s")
@@ -611,13 +651,13 @@ class ControllerProcess:
         """Death or a hung heartbeat of the controller; drains the running session's rings."""
         # A tick may legitimately wait for a ServoJ reply up to its deadline: hung is silent for longer.
         stall_ns = (self.cfg.controller.stall_periods * self.period_s + self.cfg.robot.servoj_reply_timeout_s) * 1e9
-        sentinel = self._proc.sentinel
         while not self._closing:
-            died = multiprocessing.connection.wait([sentinel], timeout=self.period_s / 2)
+            died = self._exit.exited(self.period_s / 2)
             if self._closing:
                 break
             session = self._session
             if died:
+                self._proc.join(0.5)  # the fork server reports the exit code, if it still runs
                 self._controller_lost(f"the controller process died (exit code {self._proc.exitcode})")
                 break
             moving = bool(self.ex["servo_active"]) or bool(self.ex["moving"])

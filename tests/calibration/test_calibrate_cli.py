@@ -1,8 +1,9 @@
-"""Every calibration command on the mock, through the CLI, writing a temporary overlay."""
+"""Every calibration command on the mock, through the CLI, writing a temporary overlay.
+
+The README's calibration lines run once as printed, in a subprocess (tests/readme.py); the other cases call
+the CLI in-process."""
 
 import os
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -11,17 +12,15 @@ import pinocchio as pin
 from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.mock.scene import HOME, camera_matrix
+from tests.cli import run_cli
 from tests.drivers.test_cameras import fake_tree
 from tests.readme import CORNERS
 
-CLI = [sys.executable, "-m", "app.cli", "calibrate"]
 SIM = str(CONFIG_DIR / "sim.yaml")
 
 
-def calibrate(tmp_path, *args, stdin=None, timeout=240):
-    proc = subprocess.run([*CLI, *args, "--config", SIM, "--calibration-dir", str(tmp_path)], input=stdin,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
-    return proc
+def calibrate(tmp_path, *args, stdin=""):
+    return run_cli("calibrate", *args, "--config", SIM, "--calibration-dir", tmp_path, stdin=stdin)
 
 
 def loaded(tmp_path):

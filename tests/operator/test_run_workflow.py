@@ -119,11 +119,11 @@ def test_bad_input_gives_one_line(args, message):
 
 
 def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tmp_path):
-    real = [*CLI, "run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
-    proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
+    real = ["run", "--task", "button", "--runs-dir", str(tmp_path), "--config", str(CONFIG_DIR / "real.yaml")]
+    proc = run_cli(*real, "--non-interactive")
     assert proc.returncode != 0 and "safety.require_calibration" in proc.stderr  # no tool offset or box yet
     real += ["--set", "safety.require_calibration=false", "--set", "robot.address=127.0.0.1"]  # the instruction's turn
-    proc = subprocess.run([*real, "--non-interactive"], capture_output=True, text=True, timeout=60)
+    proc = run_cli(*real, "--non-interactive")
     assert proc.returncode != 0 and "unverified" in proc.stderr
     # real.yaml pointed at a mock on loopback, with the sim's cameras and gripper, to reach the question.
     with MockProcess(MockSettings()) as mock:
@@ -131,8 +131,7 @@ def test_unverified_instruction_is_confirmed_after_the_cheap_preflight_checks(tm
                      "--set", f"robot.feedback_port={mock.feedback_port}", "--set", f"cameras={SIM_CAMERAS}",
                      "--set", "gripper.can_interface=virtual", "--set", "gripper.can_channel=nova-uad-gripper",
                      "--set", "safety.feedback_stale_s=0.2", "--set", "safety.camera_stale_s=2.0"]  # fmt: skip
-        refused = subprocess.run([*real, *sim_parts, "--sleeping-policy"], input="no\n", capture_output=True,
-                                 text=True, timeout=120)  # fmt: skip
+        refused = run_cli(*real, *sim_parts, "--sleeping-policy", stdin="no\n")
     assert refused.returncode != 0 and "not confirmed" in refused.stderr, refused.stderr
     out = refused.stdout
     assert "WARNING: no passed bring-up record" in out and "nova2-lab" in out

@@ -1,5 +1,7 @@
 """End-to-end episodes on the mock (controller in a child process) through sockets and threads."""
 
+import os
+import signal
 import subprocess
 import threading
 import time
@@ -7,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from app.benches.faults import child_processes
 from app.benches.mock_episode import mock_episodes
 from app.benches.sleeping_engine import SleepingEngine, SleepingStandIn
 from app.config import CONFIG_DIR, load_config
@@ -85,6 +88,21 @@ def test_episode_in_each_mode_ends_at_rest_with_a_readable_recording(tmp_path, m
     assert result.aal_ms > 0 and result.dbl_ms > 0
     verify_recording(result.recording)
     assert (tmp_path / f"episode-{result.episode_id}.json").exists()
+
+
+def test_the_fork_server_ending_mid_episode_is_not_the_controller_ending(tmp_path):
+    """The controller process is forked from a server, whose pipe to the main process also carries the
+    controller's exit status; the server killed mid-episode leaves the controller streaming to the time limit."""
+
+    def kill_fork_server(world, hw, runner):
+        (server,) = [pid for pid, cmdline in child_processes(os.getpid()) if b"multiprocessing.forkserver" in cmdline]
+        os.kill(server, signal.SIGKILL)
+
+    result, snapshot = run_episode(tmp_path, sim_cfg(), seconds=2.0, fault=kill_fork_server)
+    assert result.stop_reason == "time limit" and not result.faulted and result.stopped_at_rest, result.stop_reason
+    # and the next episode's controller comes from a fork server started again
+    result, _ = run_episode(tmp_path, sim_cfg(), seconds=1.0)
+    assert result.stop_reason == "time limit" and not result.faulted, result.stop_reason
 
 
 def test_uad_with_the_tiny_network(tmp_path):

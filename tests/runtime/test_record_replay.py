@@ -25,11 +25,11 @@ SECONDS, FPS = 5.0, 20
 REPO_ID = "local/nova2-button"
 
 
-def record(root, runs, episodes=2, **kwargs):
-    command = [*CLI, "record", "--task", "button", "--mock", "--episodes", str(episodes), "--non-interactive",
-               "--dataset-root", str(root), "--runs-dir", str(runs), "--time-limit-s", str(SECONDS),
-               *TIMING_HEADROOM_ARGS]  # fmt: skip
-    return subprocess.run(command, capture_output=True, text=True, timeout=300, **kwargs)
+def record(root, runs, cwd, episodes=2):
+    """What the README's mock recording line records, in-process: the dataset's checks need no fresh interpreter."""
+    return run_cli("record", "--task", "button", "--mock", "--episodes", episodes, "--non-interactive",
+                   "--dataset-root", root, "--runs-dir", runs, "--time-limit-s", SECONDS, *TIMING_HEADROOM_ARGS,
+                   cwd=cwd)  # fmt: skip
 
 
 @pytest.fixture(scope="module")

@@ -300,6 +300,32 @@ def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_
         assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
 
 
+def test_a_hang_up_of_the_whole_group_ends_in_a_controlled_stop(tmp_path):
+    """A closed terminal sends SIGHUP to every process of the job: the main process, the controller process and
+    the fork server it was forked from, which dies of it. The controller still brakes the arm while streaming and
+    sends Stop(); the main process does not take the fork server's end for the controller's."""
+    with MockProcess(MockSettings()) as mock_process:
+        proc = episode_process(mock_process, tmp_path, own_group=True)
+        try:
+            wait_streaming(mock_process, proc)
+            sent_ns = time.monotonic_ns()
+            os.killpg(proc.pid, signal.SIGHUP)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        stops = mock_process.call("arrivals", "stop", sent_ns)
+        servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
+        snapshot = mock_process.call("snapshot", 5)
+    assert len(stops) >= 1 and all(t <= stops[0] for t in servoj_after)
+    assert len(servoj_after) >= 2  # braked while streaming, not an abrupt Stop()
+    assert snapshot["speed_rad_s"] < 1e-6 and snapshot["overspeed_alarms"] == 0
+    (record,) = [json.loads(path.read_text()) for path in tmp_path.glob("*/episode-*.json")]
+    # whichever process took the signal first names it: "SIGHUP received" or "SIGHUP to the controller process"
+    assert record["stopped_at_rest"] and "SIGHUP" in record["stop_reason"], record["stop_reason"]
+    assert proc.returncode == 128 + signal.SIGHUP, (proc.returncode, err)
+
+
 def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
     """Ctrl-Z signals the whole foreground group: the controller process ignores it (frozen, it would leave the arm
     on a stale stream), the main process brings the arm to a controlled stop, keeps the record, then suspends
