@@ -16,8 +16,8 @@ main or the controller process). Then, per row:
   the ServoJ received (the fault is defined by that limit); for a refused ServoJ or a silent reply,
   the mock's receive stamp of the first ServoJ after the injection; for a camera or the gripper falling
   silent, the last frame or status PDO the app received; for a SIGKILL, the moment the killed process
-  had exited as the survivor sees it (a zombie, or the controller reparented; the kernel frees a large
-  process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
+  had exited as the survivor sees it (its pidfd turns readable once every thread is gone; the kernel
+  frees a large process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
   unreachable or out-of-box target, a failing inference), the release of the first chunk carrying it
   (a stalled one: its request); for a CAN bus-off, python-can's receive thread failing on it (a send
   fails at once, but the app sends only when the gripper's target changes); for a hung controller
@@ -595,32 +595,19 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
         whom, sig = case.inject
         children = controller_children(proc.pid)
         target = proc.pid if whom == "main" else children[0]
+        from app.servo.controller_process import ExitWatch
+
+        exit_watch = ExitWatch(target)  # what the survivor watches the killed one through
         (out / "injected_ns").write_text(now)
         os.kill(target, getattr(signal, sig))
-        if sig == "SIGKILL":  # the evidence a survivor can see: the kernel's exit of the killed one
-            (out / "evidence_ns").write_text(str(_exited_ns(target, children[0] if whom == "main" else None)))
+        if sig == "SIGKILL":  # the evidence a survivor can see: the killed process's exit, as its pidfd reports it
+            exit_watch.exited(5.0)
+            (out / "evidence_ns").write_text(str(time.monotonic_ns()))
+        exit_watch.close()
         if whom == "main":  # the orphaned controller brakes, sends Stop() and exits: judge the arm after that
             deadline = time.monotonic() + 10.0
             while Path(f"/proc/{children[0]}").exists() and time.monotonic() < deadline:
                 time.sleep(0.05)
-
-
-def _exited_ns(pid: int, child: int | None = None, within_s: float = 5.0) -> int:
-    """When ``pid`` (SIGKILLed) has exited as its survivor sees it: it is a zombie or gone, or ``child`` was
-    reparented (the controller's parent check). The kernel tears a large process's memory down first, which
-    on a loaded machine takes a while: no survivor can notice the death before this."""
-    deadline = time.monotonic() + within_s
-    while time.monotonic() < deadline:
-        try:
-            if child is not None:
-                if int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1]) != pid:
-                    break
-            elif Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
-                break
-        except (OSError, IndexError, ValueError):
-            break
-        time.sleep(0.0005)
-    return time.monotonic_ns()
 
 
 def _meets_target(case: FaultCase, row: dict, budget_s: float) -> bool:

@@ -23,6 +23,8 @@ Failure of either side:
 
 from __future__ import annotations
 
+import contextlib
+import math
 import multiprocessing as mp
 import os
 import select
@@ -418,16 +420,19 @@ class ExitWatch:
 
     def exited(self, timeout_s: float = 0.0) -> bool:
         """Waits up to ``timeout_s`` for the exit."""
-        if self._pidfd is None:
+        pidfd = self._pidfd
+        if pidfd is None:
             return True
         poll = select.poll()  # one per call: two threads may wait at once (a poll object refuses that)
-        poll.register(self._pidfd, select.POLLIN)
-        return bool(poll.poll(int(timeout_s * 1000)))
+        poll.register(pidfd, select.POLLIN)
+        return bool(poll.poll(math.ceil(timeout_s * 1000)))
 
     def kill(self) -> None:
         """SIGKILL through the pidfd: never a later process that reuses the pid."""
-        if not self.exited():
-            signal.pidfd_send_signal(self._pidfd, signal.SIGKILL)
+        pidfd = self._pidfd
+        if pidfd is not None:
+            with contextlib.suppress(ProcessLookupError):  # it exited on its own meanwhile
+                signal.pidfd_send_signal(pidfd, signal.SIGKILL)
 
     def close(self) -> None:
         if self._pidfd is not None:
@@ -499,8 +504,10 @@ class ControllerProcess:
     def start(self) -> ControllerProcess:
         self.ex = x.Exchange.create(self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
         self.exchange_open = True
-        # Forked from a server that has imported this module once per main process: 0.4-0.7 s less per start
-        # than spawn, which re-imports the app and the main script (LeRobot's, with PyTorch) in every child.
+        # Forked from a server that has imported this module, once per main process: 20 ms a start instead of
+        # spawn's 0.4-0.7 s of importing the app again. Each child still imports the main process's main
+        # module (multiprocessing's prepare): nothing for nova-uad's CLI or pytest; LeRobot's scripts bring
+        # PyTorch with theirs (about 9 s per connect under lerobot-replay, as under spawn).
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload([__name__])
         self._conn, child_conn = ctx.Pipe()
@@ -657,8 +664,7 @@ class ControllerProcess:
                 break
             session = self._session
             if died:
-                self._proc.join(0.5)  # the fork server reports the exit code, if it still runs
-                self._controller_lost(f"the controller process died (exit code {self._proc.exitcode})")
+                self._controller_lost("the controller process died")
                 break
             moving = bool(self.ex["servo_active"]) or bool(self.ex["moving"])
             silent_ns = time.monotonic_ns() - int(self.ex["heartbeat_ns"])

@@ -13,6 +13,7 @@ import yaml
 
 from app.config import CONFIG_DIR
 from app.logging.records import RunDir
+from app.runtime import episode as episode_module
 from drivers.mock.controller import MockSettings
 from drivers.mock.process import MockProcess
 from tests.cli import run_cli
@@ -34,12 +35,12 @@ def last_line(text):
     return text.strip().splitlines()[-1]
 
 
-def test_scripted_operator_runs_two_labelled_episodes(tmp_path):
+def test_scripted_operator_runs_two_labelled_episodes(tmp_path, monkeypatch):
     # reset Enter, label s + note, reset Enter, label f + empty note
     script = "\ns\nlooked good\n\nf\n\n"
-    # A subprocess: the first episode of a process is its warm-up, and this one is the process's first.
-    proc = subprocess.run([*BASE, "--episodes", "2", "--time-limit-s", "2", "--runs-dir", str(tmp_path)],
-                          input=script, capture_output=True, text=True, timeout=240)  # fmt: skip
+    # The first episode of a process is its warm-up: this run's first is, as in a fresh `nova-uad run`.
+    monkeypatch.setattr(episode_module, "_FIRST_EPISODE_OF_PROCESS", [True])
+    proc = run_cli(*RUN, "--episodes", "2", "--time-limit-s", "2", "--runs-dir", tmp_path, stdin=script)
     assert proc.returncode == 0, proc.stderr
     run_dir = Path(last_line(proc.stdout).removeprefix("run directory: "))
     assert run_dir.parent == tmp_path

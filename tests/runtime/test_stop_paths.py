@@ -330,17 +330,13 @@ def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
     """Ctrl-Z signals the whole foreground group: the controller process ignores it (frozen, it would leave the arm
     on a stale stream), the main process brings the arm to a controlled stop, keeps the record, then suspends
     itself; continued (`fg`), it exits with 128 + SIGTSTP."""
-    from app.benches.faults import controller_children
-
     with MockProcess(MockSettings()) as mock_process:
         proc = episode_process(mock_process, tmp_path, own_group=True)
         try:
             wait_streaming(mock_process, proc)
-            children = controller_children(proc.pid)
             sent_ns = time.monotonic_ns()
-            for pid in children:  # as the terminal sends it: to the child too (not to this test's own group)
-                os.kill(pid, signal.SIGTSTP)
-            proc.send_signal(signal.SIGTSTP)
+            # as the terminal sends it: to the job's whole group (the controller process and its fork server too)
+            os.killpg(proc.pid, signal.SIGTSTP)
             deadline = time.monotonic() + 30
             while process_state(proc.pid) != "T":
                 assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
@@ -348,7 +344,7 @@ def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
             stops = mock_process.call("arrivals", "stop", sent_ns)
             servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
             snapshot = mock_process.call("snapshot", 5)
-            proc.send_signal(signal.SIGCONT)
+            os.killpg(proc.pid, signal.SIGCONT)  # `fg` continues the whole group
             out, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
