@@ -682,10 +682,11 @@ class ControllerProcess:
         delivered = self._deliver_stop()
         session = self._session
         if session is not None and not session.finished.is_set():
-            session.drain()
-            session.end_lost(
-                reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}", detected_ns
-            )
+            session.drain()  # a session it ended before exiting (a SIGHUP to it, say) keeps its own end
+            if not session.finished.is_set():
+                session.end_lost(
+                    reason if delivered is None else f"{reason}; Stop() not delivered: {delivered}", detected_ns
+                )
 
     def _deliver_stop(self) -> str | None:
         """Connect to the dashboard and send Stop(); the reason it could not, or None."""
