@@ -269,15 +269,23 @@ def wait_streaming(mock_process, proc, servoj=150):
         time.sleep(0.1)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
-def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_kept(tmp_path, sig):
+@pytest.mark.parametrize(("sig", "to_group"), [(signal.SIGTERM, False), (signal.SIGHUP, False), (signal.SIGINT, False),
+                                              (signal.SIGHUP, True)],
+                         ids=["SIGTERM", "SIGHUP", "SIGINT", "SIGHUP to the group"])  # fmt: skip
+def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_kept(tmp_path, sig, to_group):
+    """``to_group``: as a closed terminal sends it, to every process of the job: the main process, the controller
+    process and the fork server it was forked from, which dies of it; the controller still brakes the arm while
+    streaming and sends Stop(), and the main process does not take the fork server's end for the controller's."""
     with MockProcess(MockSettings()) as mock_process:
         # SIGINT: as from a background job, which inherits it ignored; a SIGINT to the app must still stop the arm
-        proc = episode_process(mock_process, tmp_path, sigint_ignored=sig == signal.SIGINT)
+        proc = episode_process(mock_process, tmp_path, sigint_ignored=sig == signal.SIGINT, own_group=to_group)
         try:
             wait_streaming(mock_process, proc)
             sent_ns = time.monotonic_ns()
-            proc.send_signal(sig)
+            if to_group:
+                os.killpg(proc.pid, sig)
+            else:
+                proc.send_signal(sig)
             out, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
@@ -291,39 +299,13 @@ def test_a_signal_to_the_main_process_ends_in_a_controlled_stop_with_the_record_
     records = list(tmp_path.glob("*/episode-*.json"))
     assert len(records) == 1, (out, err)
     record = json.loads(records[0].read_text())
-    assert record["stopped_at_rest"]
+    assert record["stopped_at_rest"], record["stop_reason"]
     recording = subprocess.run([RERUN, "rrd", "verify", record["recording"]], capture_output=True, timeout=60)
     assert recording.returncode == 0
     if sig == signal.SIGINT:
         assert proc.returncode == 0 and "operator stop (Ctrl-C)" in record["stop_reason"]
-    else:
+    else:  # to the group: "SIGHUP received" or "SIGHUP to the controller process", whichever took it first
         assert proc.returncode == 128 + sig and sig.name in record["stop_reason"], (proc.returncode, err)
-
-
-def test_a_hang_up_of_the_whole_group_ends_in_a_controlled_stop(tmp_path):
-    """A closed terminal sends SIGHUP to every process of the job: the main process, the controller process and
-    the fork server it was forked from, which dies of it. The controller still brakes the arm while streaming and
-    sends Stop(); the main process does not take the fork server's end for the controller's."""
-    with MockProcess(MockSettings()) as mock_process:
-        proc = episode_process(mock_process, tmp_path, own_group=True)
-        try:
-            wait_streaming(mock_process, proc)
-            sent_ns = time.monotonic_ns()
-            os.killpg(proc.pid, signal.SIGHUP)
-            out, err = proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-        stops = mock_process.call("arrivals", "stop", sent_ns)
-        servoj_after = mock_process.call("arrivals", "servoj", sent_ns)
-        snapshot = mock_process.call("snapshot", 5)
-    assert len(stops) >= 1 and all(t <= stops[0] for t in servoj_after)
-    assert len(servoj_after) >= 2  # braked while streaming, not an abrupt Stop()
-    assert snapshot["speed_rad_s"] < 1e-6 and snapshot["overspeed_alarms"] == 0
-    (record,) = [json.loads(path.read_text()) for path in tmp_path.glob("*/episode-*.json")]
-    # whichever process took the signal first names it: "SIGHUP received" or "SIGHUP to the controller process"
-    assert record["stopped_at_rest"] and "SIGHUP" in record["stop_reason"], record["stop_reason"]
-    assert proc.returncode == 128 + signal.SIGHUP, (proc.returncode, err)
 
 
 def test_ctrl_z_brakes_the_arm_then_suspends_the_app_and_fg_ends_it(tmp_path):
