@@ -26,8 +26,11 @@ run: $(STAMP)
 	@[ -f $(TINY)/model.safetensors ] || $(BIN)/nova-uad make-tiny-policy $(TINY)
 	$(BIN)/nova-uad episode --config configs/sim.yaml --mock --mode uad --seconds 5
 
+# The suite starts about 200 interpreters; with PYTHONDONTWRITEBYTECODE set (as on the CI machines) each would
+# compile the project's modules again, so they are compiled once here (__pycache__ is git-ignored).
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/python -m compileall -q app drivers calibration plugins
 	$(BIN)/python -m pytest -q
 
 proto: $(STAMP)

@@ -2,6 +2,8 @@
 the stored actions are the hand's motion exactly (absolute, configured frame and units), and replaying them, with
 nova-uad's replay and with LeRobot's own lerobot-replay, drives the arm along the recorded path."""
 
+import logging
+import os
 import signal
 import socket
 import subprocess
@@ -30,6 +32,25 @@ def record(root, runs, cwd, episodes=2):
     return run_cli("record", "--task", "button", "--mock", "--episodes", episodes, "--non-interactive",
                    "--dataset-root", root, "--runs-dir", runs, "--time-limit-s", SECONDS, *TIMING_HEADROOM_ARGS,
                    cwd=cwd)  # fmt: skip
+
+
+def lerobot_replay(*args: str, cwd) -> None:
+    """LeRobot's `lerobot-replay ARGS` in-process, as its console script runs it (`main()`: the plugins, then the
+    parsed replay); the logging it sets up is undone. A fresh interpreter would add its PyTorch and LeRobot import
+    (about 10 s) and, in the controller process it starts, the import of the script's module again (about 9 s)."""
+    from lerobot.scripts import lerobot_replay as script
+
+    logger = logging.getLogger()
+    handlers, level, argv, here = logger.handlers[:], logger.level, sys.argv, os.getcwd()
+    try:
+        sys.argv = ["lerobot-replay", *args]
+        os.chdir(cwd)
+        script.main()
+    finally:
+        sys.argv = argv
+        os.chdir(here)
+        logger.handlers[:] = handlers
+        logger.setLevel(level)
 
 
 @pytest.fixture(scope="module")
@@ -156,13 +177,10 @@ def test_lerobot_replay_replays_the_episode_on_a_standalone_mock(recorded, tmp_p
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)  # fmt: skip
     try:
         assert "serving" in mock.stdout.readline()
-        replay = subprocess.run(
-            [sys.executable, "-m", "lerobot.scripts.lerobot_replay", "--robot.type=dobot_nova2",
-             f"--robot.dashboard_port={dashboard}", f"--robot.feedback_port={feedback}",
-             f"--robot.calibration_dir={tmp_path / 'calibration'}", f"--dataset.repo_id={REPO_ID}",
-             f"--dataset.root={root}", "--dataset.episode=0", "--play_sounds=false"],
-            capture_output=True, text=True, timeout=240, cwd=tmp_path)  # fmt: skip
-        assert replay.returncode == 0, replay.stderr[-3000:]
+        lerobot_replay("--robot.type=dobot_nova2", f"--robot.dashboard_port={dashboard}",
+                       f"--robot.feedback_port={feedback}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
+                       f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}", "--dataset.episode=0",
+                       "--play_sounds=false", cwd=tmp_path)  # fmt: skip
         client = FeedbackClient("127.0.0.1", feedback, stale_after_s=1.0).start()
         try:
             q = np.radians(np.asarray(client.wait_for_packet(2.0)["QActual"], dtype=float))
