@@ -504,6 +504,16 @@ class ControllerProcess:
     def start(self) -> ControllerProcess:
         self.ex = x.Exchange.create(self.cfg.policy.chunk_size, self.cfg.policy.features.action_dim)
         self.exchange_open = True
+        try:
+            self._launch()
+        except BaseException:  # a child that died or hung before it was ready, or Ctrl-C meanwhile
+            self._abandon_start()
+            raise
+        self._watcher = threading.Thread(target=self._watch, name="controller-watcher", daemon=True)
+        self._watcher.start()
+        return self
+
+    def _launch(self) -> None:
         # Forked from a server that has imported this module, once per main process: 20 ms a start instead of
         # spawn's 0.4-0.7 s of importing the app again. Each child still imports the main process's main
         # module (multiprocessing's prepare): nothing for nova-uad's CLI or pytest; LeRobot's scripts bring
@@ -511,18 +521,34 @@ class ControllerProcess:
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload([__name__])
         self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=controller_main, args=(self.cfg, self.ex.name, child_conn, os.getpid()),
-                                 name="nova-uad-controller", daemon=True)  # fmt: skip
-        self._proc.start()
-        self._exit = ExitWatch(self._proc.pid)
-        child_conn.close()
+        try:
+            self._proc = ctx.Process(target=controller_main, args=(self.cfg, self.ex.name, child_conn, os.getpid()),
+                                     name="nova-uad-controller", daemon=True)  # fmt: skip
+            self._proc.start()
+            self._exit = ExitWatch(self._proc.pid)
+        finally:
+            child_conn.close()
         if not self._conn.poll(READY_TIMEOUT_S):
-            self._kill()
             raise ControllerDied(f"the controller process did not start within {READY_TIMEOUT_S} s")
-        _, self.pid, self.realtime_granted, self.realtime = self._conn.recv()
-        self._watcher = threading.Thread(target=self._watch, name="controller-watcher", daemon=True)
-        self._watcher.start()
-        return self
+        try:
+            _, self.pid, self.realtime_granted, self.realtime = self._conn.recv()
+        except EOFError:  # it exited: its traceback went to this process's stderr
+            self._exit.exited(2.0)
+            code = self._proc.exitcode
+            raise ControllerDied("the controller process exited before it was ready"
+                                 + (f" (exit code {code})" if code is not None else "")) from None  # fmt: skip
+
+    def _abandon_start(self) -> None:
+        """End the child of a start that failed and free what the start took: the pidfd, the pipe, the block."""
+        if self._exit is not None:
+            self._kill()
+            self._exit.close()
+        if self._conn is not None:
+            self._conn.close()
+        with self.publish_lock:
+            self.exchange_open = False
+            self.ex.close()
+        self._proc = None
 
     def connect(self) -> ControllerProcess:
         """Connect and enable the arm (in the controller process)."""

@@ -308,3 +308,45 @@ def test_the_controller_refuses_a_machine_whose_stores_may_be_reordered(monkeypa
     monkeypatch.setattr(platform, "machine", lambda: machine)
     with pytest.raises(UserError, match=f"this machine is {machine}: .* correct only on x86-64"):
         ControllerProcess(sim_cfg()).start()
+
+
+@pytest.mark.parametrize("fault", ["dies", "hangs", "Ctrl-C"])
+def test_a_start_that_fails_ends_its_child_and_frees_the_pipe_the_pidfd_and_the_block(monkeypatch, fault):
+    """The child is replaced (pickled by reference, it runs in the forked process) by one that raises at once, or
+    one that never says it is ready: the start raises its error in one line, or the Ctrl-C that interrupted it,
+    and leaves no process, no open descriptor and no shared-memory block behind."""
+    import threading
+
+    from app.servo import controller_process as cp
+    from tests.runtime import controller_faults
+
+    stand_in = controller_faults.dies_before_ready if fault == "dies" else controller_faults.never_ready
+    monkeypatch.setattr(cp, "controller_main", stand_in)
+    monkeypatch.setattr(cp, "READY_TIMEOUT_S", 2.0 if fault == "hangs" else 30.0)
+    watched = []
+
+    class RecordedExitWatch(cp.ExitWatch):
+        def __init__(self, pid):
+            super().__init__(pid)
+            watched.append((pid, self._pidfd))
+
+    monkeypatch.setattr(cp, "ExitWatch", RecordedExitWatch)
+    arm = cp.ControllerProcess(sim_cfg())
+    if fault == "Ctrl-C":
+        # SIGINT to the main thread, blocked in the wait for "ready", as a Ctrl-C at the terminal comes
+        threading.Timer(2.0, signal.pthread_kill, args=(threading.main_thread().ident, signal.SIGINT)).start()
+        with pytest.raises(KeyboardInterrupt):
+            arm.start()
+    else:
+        expected = "exited before it was ready" if fault == "dies" else "did not start within 2.0 s"
+        with pytest.raises(cp.ControllerDied, match=expected):
+            arm.start()
+    ((pid, pidfd),) = watched
+    deadline = time.monotonic() + 5.0
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:  # reaped by the fork server
+        time.sleep(0.01)
+    assert not Path(f"/proc/{pid}").exists(), f"the controller process {pid} outlived its failed start"
+    assert arm._conn.closed and not arm.exchange_open
+    assert not Path(f"/dev/shm/{arm.ex.name.lstrip('/')}").exists()
+    fd = Path(f"/proc/self/fd/{pidfd}")
+    assert not (fd.exists() and os.readlink(fd) == "anon_inode:[pidfd]"), "the pidfd was left open"
