@@ -333,10 +333,15 @@ def test_a_start_that_fails_ends_its_child_and_frees_the_pipe_the_pidfd_and_the_
     monkeypatch.setattr(cp, "ExitWatch", RecordedExitWatch)
     arm = cp.ControllerProcess(sim_cfg())
     if fault == "Ctrl-C":
-        # SIGINT to the main thread, blocked in the wait for "ready", as a Ctrl-C at the terminal comes
-        threading.Timer(2.0, signal.pthread_kill, args=(threading.main_thread().ident, signal.SIGINT)).start()
-        with pytest.raises(KeyboardInterrupt):
-            arm.start()
+        # SIGINT to the main thread, blocked in the wait for "ready", as a Ctrl-C at the terminal comes, and handled
+        # as the CLI handles it: a suite started as a shell's background job inherits SIGINT ignored
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            threading.Timer(2.0, signal.pthread_kill, args=(threading.main_thread().ident, signal.SIGINT)).start()
+            with pytest.raises(KeyboardInterrupt):
+                arm.start()
+        finally:
+            signal.signal(signal.SIGINT, previous)
     else:
         expected = "exited before it was ready" if fault == "dies" else "did not start within 2.0 s"
         with pytest.raises(cp.ControllerDied, match=expected):
