@@ -191,11 +191,15 @@ def test_packets_that_arrived_on_time_are_fresh_after_the_reader_thread_was_kept
         arm.connect()
         try:
             arm.state()
-            start = time.monotonic()
+            start_ns = time.monotonic_ns()
             math.factorial(150_000)  # holds the GIL throughout: the feedback thread cannot run
-            held_s = time.monotonic() - start
+            held_s = (time.monotonic_ns() - start_ns) / 1e9
             assert held_s > 0.25, f"the GIL was held only {held_s:.3f} s: nothing tested"
-            assert arm.state().received_ns > time.monotonic_ns() - 0.05e9
+            # The newest of the packets that waited: the mock sends one right after each physics step it logs, so
+            # the packet of the step before its last one had arrived (a bound that does not depend on when the
+            # mock's process was scheduled, which a fixed age does on a loaded machine).
+            sent_by_ns = mock.call("motion", start_ns)[-2][0]
+            assert arm.state().received_ns >= sent_by_ns
             mock.call("stall_feedback")
             assert wait_until(lambda: _raises(arm.state, StaleFeedbackError), 2)  # a silent controller still is
         finally:
