@@ -507,7 +507,7 @@ class ControllerProcess:
         try:
             self._launch()
         except BaseException:  # a child that died or hung before it was ready, or Ctrl-C meanwhile
-            self._abandon_start()
+            self._release()
             raise
         self._watcher = threading.Thread(target=self._watch, name="controller-watcher", daemon=True)
         self._watcher.start()
@@ -538,10 +538,13 @@ class ControllerProcess:
             raise ControllerDied("the controller process exited before it was ready"
                                  + (f" (exit code {code})" if code is not None else "")) from None  # fmt: skip
 
-    def _abandon_start(self) -> None:
-        """End the child of a start that failed and free what the start took: the pidfd, the pipe, the block."""
+    def _release(self) -> None:
+        """End the child if it still runs and free what the start took: the pidfd, the pipe, the block (after a
+        close, or a start that failed part-way)."""
         if self._exit is not None:
             self._kill()
+            if self._watcher is not None:
+                self._watcher.join(2.0)
             self._exit.close()
         if self._conn is not None:
             self._conn.close()
@@ -569,15 +572,7 @@ class ControllerProcess:
             except (ControllerDied, TimeoutError, OSError, EOFError):
                 pass
         self._exit.exited(5.0)
-        self._kill()
-        if self._watcher is not None:
-            self._watcher.join(2.0)
-        self._exit.close()
-        self._conn.close()
-        with self.publish_lock:
-            self.exchange_open = False
-            self.ex.close()
-        self._proc = None
+        self._release()
 
     def _kill(self) -> None:
         if self._proc is not None and not self._exit.exited():
