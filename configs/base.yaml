@@ -110,6 +110,8 @@ controller:                    # the servo loop's own process (owns the arm's co
   stall_periods: 6             # silent this many servo periods while moving = hung (above the overrun tolerance);
                                # a controller that dies is seen at once
   max_chunk_age_s: 1.0         # a policy chunk whose observation is older when it would start is refused: stop
+  max_gap_s: 0.1               # a longer gap between two servo ticks (a stall, a stopped process, a suspend):
+                               # Stop() where the arm is; a shorter one over 1.5 periods re-bases on the arm's state
 
 remote:                        # remote inference: `nova-uad serve` on a GPU host, policy.remote on the robot PC
   bind: 127.0.0.1:50051        # the server's interface:port (loopback by default; a LAN address to serve a robot PC)

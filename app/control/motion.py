@@ -83,6 +83,12 @@ class MotionController:
         self.streamer.reset(q_measured)
         self._last_command = np.asarray(q_measured, dtype=float).copy()
 
+    def rebase(self, q_sent: np.ndarray, measured_velocity: np.ndarray) -> None:
+        """After a gap in the servo loop: go on from the command last sent at the arm's measured joint speeds (see
+        :meth:`ServoStreamer.rebase`); the next :meth:`tick` is checked against that command."""
+        self.streamer.rebase(q_sent, measured_velocity)
+        self._last_command = np.asarray(q_sent, dtype=float).copy()
+
     def start_chunk(self, q_reference: np.ndarray) -> None:
         self.converter.start_chunk(q_reference)
 

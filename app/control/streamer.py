@@ -103,6 +103,7 @@ class ServoStreamer:
         self._segment_steps = 0  # servo periods since the current target was set
         self._segment_s = action_period_s  # the time the current segment was planned to take
         self._previous: np.ndarray | None = None  # the target before the current one, while streaming through it
+        self._following: np.ndarray | None = None  # what the current segment's plan passes towards (None: a stop)
         self._passing = False  # the target is reached: passing it at its pass-through velocity
         self._plan_end_s = 0.0  # when the plan being followed ends, in the segment's time (from its target)
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
@@ -134,6 +135,27 @@ class ServoStreamer:
         self._inp.current_velocity = np.zeros(DOFS)
         self._inp.current_acceleration = np.zeros(DOFS)
         self._hold()
+
+    def rebase(self, position: np.ndarray, velocity: np.ndarray) -> None:
+        """The servo loop was away longer than 1.5 servo periods: the command computed for the tick that did not come
+        is dropped, and the stream goes on from ``position`` (the command last sent) at ``velocity`` (the arm's
+        measured joint speeds, within the limits) with no acceleration. The segment being followed is planned again
+        from there, to its target in the time it had left when that command was sent (the loop shifts its action
+        clock by the gap), so the arm neither jumps to where the old plan would be by now nor hurries to catch up
+        with it; braking, or passing a target at speed, goes on from the new state by itself."""
+        position, velocity = np.asarray(position, dtype=float), np.asarray(velocity, dtype=float)
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
+            raise SafetyViolation(f"cannot re-base the stream on {position} at {velocity}")
+        inp = self._inp
+        inp.current_position = np.clip(position, self.lower, self.upper)
+        inp.current_velocity = np.clip(velocity, -self.max_velocity, self.max_velocity)
+        inp.current_acceleration = np.zeros(DOFS)
+        self._segment_steps = max(self._segment_steps - 1, 0)  # back to the step of the command last sent
+        if self._holding or self._passing or self._target is None:
+            return
+        remaining = self._segment_s - self._segment_steps * self.servo_period_s
+        if not self._plan_segment(self._following, max(remaining, self.servo_period_s)):
+            self.rejected_targets += 1  # no plan from here within the limits: holding, braking from the new state
 
     def _hold(self) -> None:
         self._passing = False
@@ -180,6 +202,7 @@ class ServoStreamer:
         self._target = np.clip(target, self.lower, self.upper)
         if following is None and expect_following and previous is not None:
             following = 2 * self._target - previous
+        self._following = following
         self._segment_steps = 0
         self._segment_s = self.action_period_s if duration_s is None else max(duration_s, self.servo_period_s)
         if not self._plan_segment(following, self._segment_s):
@@ -216,6 +239,7 @@ class ServoStreamer:
             return False
         saved = self._saved_input()
         if self._plan_segment(following, max(remaining, self.servo_period_s), latest, hold_if_refused=False):
+            self._following = following
             return True
         self._restore_input(saved)  # unchanged input: Ruckig goes on with the plan it is following
         return False

@@ -393,7 +393,7 @@ class Controller:
         # the heartbeat while something is streamed).
         loop.streaming_ended = lambda: ex.__setitem__("servo_active", 0)
         loop.run()
-        ex["overruns"], ex["longest_overrun_run"] = loop.overruns, loop.longest_overrun_run
+        ex["overruns"], ex["longest_overrun_run"], ex["rebases"] = loop.overruns, loop.longest_overrun_run, loop.rebases
         ex["cpu_s"], ex["wall_s"] = time.process_time() - cpu0, time.monotonic() - wall0
         ex["stop_started_ns"] = loop.stop_started_ns
         ex["faulted"], ex["at_rest"] = loop.faulted, loop.stopped_at_rest
@@ -748,6 +748,7 @@ class ServoSession:
         self.stopped_at_rest = False
         self.overruns = 0
         self.longest_overrun_run = 0
+        self.rebases = 0
         self.stop_started_ns = 0
         self.cpu_percent = 0.0
         self.realtime = controller.realtime
@@ -777,7 +778,7 @@ class ServoSession:
 
     def controller_figures(self) -> dict:
         return {"process": True, "realtime": self.realtime, "realtime_granted": self.controller.realtime_granted,
-                "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run,
+                "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run, "rebases": self.rebases,
                 "cpu_percent": round(self.cpu_percent, 2), "stop_started_ns": self.stop_started_ns}  # fmt: skip
 
     # ------------------------------------------------------------------ chunks in
@@ -872,6 +873,7 @@ class ServoSession:
                 self.stop_reason = x.text(ex["servo_reason"])
                 self.faulted, self.stopped_at_rest = bool(ex["faulted"]), bool(ex["at_rest"])
                 self.overruns, self.longest_overrun_run = int(ex["overruns"]), int(ex["longest_overrun_run"])
+                self.rebases = int(ex["rebases"])
                 self.stop_started_ns = int(ex["stop_started_ns"])
                 wall = float(ex["wall_s"])
                 self.cpu_percent = 100.0 * float(ex["cpu_s"]) / wall if wall > 0 else 0.0

@@ -12,7 +12,14 @@ the baseline the process is measured against (:mod:`app.benches.servo`).
 
 A tick later than 1.5 servo periods after the previous one is an overrun: counted, the missed
 ticks skipped (never sent as a burst), and more than ``controller.max_consecutive_overruns`` in a
-row is a fault.
+row is a fault. Nothing of the plan is resumed after it: the arm stopped, or slowed, on the last
+ServoJ while the loop was away, so the command computed for the tick that did not come is dropped,
+the streamer goes on from the command last sent at the arm's measured joint speeds, and the action
+clock moves on by the gap (each action still gets its whole segment: no catching up tick by tick).
+A gap longer than ``controller.max_gap_s`` (a stall, a stopped process, a suspend) ends the episode
+with ``Stop()`` where the arm is, without braking along a plan: the arm's state is no longer known
+well enough for one. Gaps are measured on ``CLOCK_BOOTTIME``, which counts a suspend (monotonic
+time does not), and cross-checked with the feedback packets' own clock.
 """
 
 from __future__ import annotations
@@ -136,6 +143,7 @@ class ServoLoop:
         self.stopped_at_rest = False
         self.overruns = 0
         self.longest_overrun_run = 0
+        self.rebases = 0  # ticks after a gap that went on from the arm's measured state
         self.cpu_s = self.wall_s = 0.0  # this loop's own thread: CPU time and wall time it ran
         self.stop_started_ns = 0  # when the controlled stop began (the fault seen, or the stop asked for)
         self.heartbeat = None  # called while the controlled stop waits (the controller process's liveness)
@@ -148,6 +156,8 @@ class ServoLoop:
         self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
+        self._sent_boot_ns = self._sent_ns = 0  # when the last ServoJ went out: CLOCK_BOOTTIME, monotonic (0: none)
+        self._last_packet_ms = None  # the feedback packet's own TimeStamp at the previous tick
         self.finished = threading.Event()
 
     # ---------------------------------------------------------------- other threads' side
@@ -336,6 +346,7 @@ class ServoLoop:
 
     def _send(self, q: np.ndarray) -> None:
         r = self.cfg.robot
+        self._sent_boot_ns, self._sent_ns = time.clock_gettime_ns(time.CLOCK_BOOTTIME), time.monotonic_ns()
         self.arm.servo_j(q, r.servo_period_s, r.servoj_aheadtime, r.servoj_gain)
 
     def _count_overrun(self, now_ns: int, consecutive: int) -> int:
@@ -350,6 +361,61 @@ class ServoLoop:
             raise Fault(f"servo loop overran {consecutive} ticks in a row (limit {limit}): "
                         f"last tick {(now_ns - self.tick_ns[-1]) / 1e6:.1f} ms after the previous one")  # fmt: skip
         return consecutive
+
+    def _send_gap_ns(self) -> int:
+        """Time since the last ServoJ went out, on CLOCK_BOOTTIME (0 before the first), taken right before the next
+        one goes: a gap over ``controller.max_gap_s`` is a fault that stops the arm where it is."""
+        if not self._sent_boot_ns:
+            return 0
+        gap_ns = time.clock_gettime_ns(time.CLOCK_BOOTTIME) - self._sent_boot_ns
+        limit = self.cfg.controller.max_gap_s
+        if gap_ns > limit * 1e9:
+            self._stop_in_place = True
+            raise Fault(f"servo loop gap: {gap_ns / 1e6:.1f} ms without a ServoJ (limit controller.max_gap_s "
+                        f"{limit} s): Stop() where the arm is")  # fmt: skip
+        return gap_ns
+
+    def _state_after_gap(self):
+        """The arm's state from a feedback packet received after the last ServoJ went out, or a Fault that stops the
+        arm where it is. The feedback's reader thread may have been stopped with the loop, and the packet it last
+        took in then shows the arm as it was before the gap: the packets waiting in the socket are taken in first,
+        and a packet from after the gap is waited for up to two servo periods."""
+        self.arm.feedback.refresh()
+        state = self.arm.state()
+        if state.received_ns <= self._sent_ns:
+            try:
+                self.arm.feedback.wait_for_packet(2 * self.period_s)
+            except (TimeoutError, ConnectionError):
+                pass  # judged below, and by the state() that follows
+            state = self.arm.state()
+        if state.received_ns <= self._sent_ns:
+            self._stop_in_place = True
+            raise Fault("servo loop gap: no feedback from the arm since the last ServoJ: Stop() where the arm is")
+        return state
+
+    def _check_packet_clock(self, state) -> None:
+        """The feedback packets' own clock (the controller's TimeStamp) saw a gap over ``controller.max_gap_s`` that
+        the host's did not: stop where the arm is. The packet read at a tick may be up to the feedback staleness
+        limit old, so that much of the packets' gap is not the loop's."""
+        previous, self._last_packet_ms = self._last_packet_ms, state.timestamp_ms
+        if previous is None:
+            return
+        limit = self.cfg.controller.max_gap_s
+        gap_s = (state.timestamp_ms - previous) / 1e3
+        if gap_s > limit + self.arm.feedback.stale_after_s:
+            self._stop_in_place = True
+            raise Fault(f"servo loop gap: the feedback packets' clock moved {gap_s * 1e3:.0f} ms between two ticks "
+                        f"(limit controller.max_gap_s {limit} s): Stop() where the arm is")  # fmt: skip
+
+    def _rebase(self) -> None:
+        """The first ServoJ after a gap over 1.5 servo periods (at most ``controller.max_gap_s``): the arm stopped or
+        slowed on the last one meanwhile, so the command computed for the tick that did not come is dropped and the
+        stream goes on from the command last sent at the arm's measured joint speeds (below the rest threshold: at
+        rest), the command for now computed from there."""
+        measured = np.asarray(self._state_after_gap().qd_rad_s, dtype=float)
+        self.motion.rebase(self._last_sent, np.where(np.abs(measured) < REST_SPEED_RAD_S, 0.0, measured))
+        self._pending = self.motion.tick()
+        self.rebases += 1
 
     def run(self) -> None:
         """The loop itself, on the calling thread, until a stop request or a fault; ends in a controlled stop."""
@@ -377,7 +443,14 @@ class ServoLoop:
                     self.stop_reason, self.faulted = request
                     break
                 state = self._check_watchdogs()
+                self._check_packet_clock(state)
                 self._check_released_targets()
+                gap_ns = self._send_gap_ns()
+                if gap_ns > OVERRUN_PERIODS * period_ns:  # the arm went on without the loop: from its state now
+                    self._rebase()
+                    if not waited:  # every action keeps its whole segment: its clock moves on by the gap
+                        next_action_ns += time.monotonic_ns() - self._sent_ns - period_ns
+                    next_tick_ns = now_ns
                 sent, self._pending = self._pending, None
                 self._send(sent)
                 self._sent_before_last, self._last_sent = self._last_sent, sent
@@ -453,7 +526,7 @@ class ServoLoop:
         self.stopped_at_rest = self._measured_at_rest()
 
     def _brake(self) -> None:
-        if self._stop_in_place:
+        if self._stop_in_place or not self._resumed_for_braking():
             return
         self.motion.hold()  # plans from the state the unsent command (if any) leaves the streamer in
         if self.heartbeat is not None:
@@ -486,6 +559,18 @@ class ServoLoop:
             delay = next_tick - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+
+    def _resumed_for_braking(self) -> bool:
+        """Whether braking may go on along a plan: after a gap (the stop asked for, or the fault seen, at the first
+        tick after one) only from the arm's measured state, and only if it is known; False: Stop() where it is."""
+        try:
+            gap_ns = self._send_gap_ns()
+            if gap_ns > OVERRUN_PERIODS * self.period_s * 1e9 and self._last_sent is not None:
+                self._rebase()
+        except Exception as exc:  # the gap's own fault, stale feedback, or no command from the measured state
+            self.stop_reason = f"{self.stop_reason}; no braking after the gap: {type(exc).__name__}: {exc}"
+            return False
+        return True
 
     def _measured_at_rest(self, within_s: float = 0.5) -> bool:
         """The measured joints come to rest (every joint below 1 mrad/s) within ``within_s`` of Stop()."""

@@ -34,7 +34,10 @@ def sim_cfg(**sets):
     return load_config(CONFIG_DIR / "sim.yaml", overrides)
 
 
-def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engine=None, world_hook=None):
+def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engine=None, world_hook=None,
+                after_hook=None):  # fmt: skip
+    """One episode on a fresh simulated world; ``world_hook(world)`` runs before it, ``after_hook(world)`` after it
+    while the mock still runs (what it received)."""
     with SimWorld(cfg) as world:
         if world_hook:
             world_hook(world)
@@ -54,6 +57,8 @@ def run_episode(tmp_path, cfg, seconds=2.0, fault=None, fault_after_s=0.8, engin
             engine.close()
             hw.close()
         snapshot = world.mock.call("snapshot", 1000)
+        if after_hook:
+            after_hook(world)
     # The app never commands what the arm cannot do: no overspeed alarm from the mock, whatever the fault.
     assert snapshot["overspeed_alarms"] == 0, world_alarms(snapshot)
     return result, snapshot
