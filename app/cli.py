@@ -12,7 +12,7 @@ from pathlib import Path
 
 from app.argtypes import bounded
 from app.config import DEFAULT_CONFIG, ConfigError, dump_yaml, load_config
-from app.errors import MotionStopped, StopSignal, UserError
+from app.errors import MotionStopped, StopSignal, UserError, suspend_if_asked
 from drivers.dobot.protocol import DobotError
 
 SECONDS = bounded(float, 0, 3600, lo_open=True)  # a duration option: positive, at most an hour
@@ -608,12 +608,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except StopSignal as exc:
         print(f"stopped: {exc.name} received; the arm was brought to a controlled stop", file=sys.stderr)
-        if exc.name == "SIGTSTP":  # the arm is at rest and released: now suspend as Ctrl-Z asked
-            import os
-            import signal
-
-            signal.signal(signal.SIGTSTP, signal.SIG_DFL)
-            os.kill(os.getpid(), signal.SIGTSTP)
+        suspend_if_asked(exc)
         return 128 + exc.signum
 
 

@@ -32,3 +32,13 @@ class StopSignal(BaseException):
 def raise_stop_signal(signum, _frame) -> None:
     """Signal handler for the commands that move the arm (installed by the CLI)."""
     raise StopSignal(signum)
+
+
+def suspend_if_asked(exc: StopSignal) -> None:
+    """After the controlled stop of a SIGTSTP (Ctrl-Z): the arm is at rest and released, so suspend as it asked."""
+    import os
+    import signal
+
+    if exc.name == "SIGTSTP":
+        signal.signal(signal.SIGTSTP, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTSTP)

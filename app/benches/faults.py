@@ -77,7 +77,9 @@ REST_HOLD_S = 0.05
 class FaultCase:
     name: str
     where: str  # mock | episode | signal | kill
-    inject: tuple  # mock: (method, *args); episode: (what,); signal: (signal name, count); kill: (whom, signal)
+    # mock: (method, *args); episode: (what,); signal: (signal name, count); kill: (whom, signal[, seconds until
+    # SIGCONT]), whom: main | controller | both (the episode's process group)
+    inject: tuple
     evidence: str  # packet (seen in a packet, reply or signal) | silence (defined by a timeout) | none (handled)
     operator_sees: str
     arm_does: str
@@ -147,6 +149,8 @@ FAULTS: tuple[FaultCase, ...] = (
               "stop: operator stop (Ctrl-C); braking cut short", "Stop() at once on the second Ctrl-C"),
     FaultCase("SIGTERM", "signal", ("SIGTERM", 1), "packet", "stop: SIGTERM received; exit 143", BRAKE),
     FaultCase("SIGHUP", "signal", ("SIGHUP", 1), "packet", "stop: SIGHUP received; exit 129", BRAKE),
+    FaultCase("SIGTSTP", "signal", ("SIGTSTP", 1), "packet", "stop: SIGTSTP received; suspended, exit 148 after fg",
+              BRAKE),
     FaultCase("main process killed", "kill", ("main", "SIGKILL"), "packet", "nothing: the process is gone",
               "the controller process brakes it, sends Stop() and exits", record=False),
     FaultCase("controller process killed", "kill", ("controller", "SIGKILL"), "packet",
@@ -154,6 +158,10 @@ FAULTS: tuple[FaultCase, ...] = (
     FaultCase("controller process hangs", "kill", ("controller", "SIGSTOP"), "silence",
               "stop: the controller process hung ...; killed", "the main process kills it and sends Stop()",
               "controller.stall_periods"),
+    FaultCase("controller process stalls 50 ms", "kill", ("controller", "SIGSTOP", 0.05), "none",
+              "nothing: the stream goes on from the arm's state", "slows on its last ServoJ, then goes on from there"),
+    FaultCase("both processes stopped 0.5 s", "kill", ("both", "SIGSTOP", 0.5), "packet",
+              "stop: servo loop gap ... (or: the controller process hung ...; killed)", "Stop() where it is"),
 )  # fmt: skip
 
 
@@ -591,15 +599,27 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
             proc.send_signal(getattr(signal, name))
             if i + 1 < count:
                 time.sleep(0.05)  # the second one arrives while the arm brakes
+        if name == "SIGTSTP":  # after its controlled stop it suspends itself: `fg`, as the operator would
+            threading.Thread(target=_continue_when_stopped, args=(proc,), daemon=True).start()
     else:
-        whom, sig = case.inject
+        whom, sig, *pause = case.inject
         children = controller_children(proc.pid)
-        target = proc.pid if whom == "main" else children[0]
+        target = proc.pid if whom in ("main", "both") else children[0]
         from app.servo.controller_process import ExitWatch
 
         exit_watch = ExitWatch(target)  # what the survivor watches the killed one through
         (out / "injected_ns").write_text(now)
-        os.kill(target, getattr(signal, sig))
+        if whom == "both":  # every process of the episode at once (its own session: the mock is not in it)
+            os.killpg(proc.pid, getattr(signal, sig))
+        else:
+            os.kill(target, getattr(signal, sig))
+        if pause:  # stopped for that long, then continued: what the loop does after the gap is what counts
+            time.sleep(pause[0])
+            if whom == "both":
+                os.killpg(proc.pid, signal.SIGCONT)
+            else:
+                os.kill(target, signal.SIGCONT)
+            (out / "evidence_ns").write_text(str(time.monotonic_ns()))  # the gap is seen once they run again
         if sig == "SIGKILL":  # the evidence a survivor can see: the killed process's exit, as its pidfd reports it
             exit_watch.exited(5.0)
             (out / "evidence_ns").write_text(str(time.monotonic_ns()))
@@ -608,6 +628,20 @@ def _inject_outside(case: FaultCase, mock, proc, out: Path, cfg: Config) -> None
             deadline = time.monotonic() + 10.0
             while Path(f"/proc/{children[0]}").exists() and time.monotonic() < deadline:
                 time.sleep(0.05)
+
+
+def _continue_when_stopped(proc, timeout_s: float = 30.0) -> None:
+    """SIGCONT ``proc`` once it has stopped itself (its /proc state ``T``), within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            return
+        if state == "T":
+            proc.send_signal(signal.SIGCONT)
+            return
+        time.sleep(0.01)
 
 
 def _meets_target(case: FaultCase, row: dict, budget_s: float) -> bool:
@@ -723,17 +757,16 @@ def _episode_main(argv: list[str]) -> int:
     p.add_argument("--feedback-port", type=int, required=True)
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
-    from app.errors import raise_stop_signal
+    from app.errors import StopSignal, raise_stop_signal, suspend_if_asked
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGTSTP):  # as the CLI's commands that move the arm
         signal.signal(sig, raise_stop_signal)
     # Ctrl-C as in a terminal, however the bench was started (a background job inherits SIGINT ignored)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    from app.errors import StopSignal
-
     try:
         return run_fault_episode(args)
     except StopSignal as exc:
+        suspend_if_asked(exc)
         return 128 + exc.signum
 
 
