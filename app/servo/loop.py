@@ -443,9 +443,9 @@ class ServoLoop:
                     self.stop_reason, self.faulted = request
                     break
                 state = self._check_watchdogs()
-                self._check_packet_clock(state)
                 self._check_released_targets()
                 gap_ns = self._send_gap_ns()
+                self._check_packet_clock(state)  # a gap the host's clocks did not count
                 if gap_ns > OVERRUN_PERIODS * period_ns:  # the arm went on without the loop: from its state now
                     self._rebase()
                     if not waited:  # every action keeps its whole segment: its clock moves on by the gap
