@@ -139,17 +139,24 @@ class ServoStreamer:
     def rebase(self, position: np.ndarray, velocity: np.ndarray) -> None:
         """The servo loop was away longer than 1.5 servo periods: the command computed for the tick that did not come
         is dropped, and the stream goes on from ``position`` (the command last sent) at ``velocity`` (the arm's
-        measured joint speeds, within the limits) with no acceleration. The segment being followed is planned again
-        from there, to its target in the time it had left when that command was sent (the loop shifts its action
-        clock by the gap), so the arm neither jumps to where the old plan would be by now nor hurries to catch up
-        with it; braking, or passing a target at speed, goes on from the new state by itself."""
+        measured joint speeds, within the joint limits and the tool-speed planning limit) with no acceleration. The
+        segment being followed is planned again from there, to its target in the time it had left when that command
+        was sent (the loop shifts its action clock by the gap), so the arm neither jumps to where the old plan would
+        be by now nor hurries to catch up with it; braking, or passing a target at speed, goes on from the new state
+        by itself."""
         position, velocity = np.asarray(position, dtype=float), np.asarray(velocity, dtype=float)
         if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
             raise SafetyViolation(f"cannot re-base the stream on {position} at {velocity}")
         inp = self._inp
-        inp.current_position = np.clip(position, self.lower, self.upper)
-        inp.current_velocity = np.clip(velocity, -self.max_velocity, self.max_velocity)
-        inp.current_acceleration = np.zeros(DOFS)
+        position = np.clip(position, self.lower, self.upper)
+        velocity = np.clip(velocity, -self.max_velocity, self.max_velocity)
+        if self._tool_position is not None and np.any(velocity):  # a measurement above the planning limit: to it
+            dt = self.servo_period_s
+            tool = self._tool_position
+            speed = float(np.linalg.norm(tool(position + velocity * dt) - tool(position)))
+            if speed / dt > self.max_tool_speed_m_s:
+                velocity = velocity * (self.max_tool_speed_m_s * TOOL_SPEED_RESCALE * dt / speed)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = position, velocity, np.zeros(DOFS)
         self._segment_steps = max(self._segment_steps - 1, 0)  # back to the step of the command last sent
         if self._holding or self._passing or self._target is None:
             return

@@ -156,3 +156,19 @@ def test_after_a_gap_the_streamer_goes_on_from_the_command_sent_at_the_measured_
         if streamer.at_rest:
             break
     assert streamer.at_rest and np.allclose(last, target, atol=1e-6)
+
+
+def test_a_measured_speed_above_the_tool_speed_planning_limit_is_not_taken_over():
+    """The arm measured faster than the planning limit allows at the tool (a servo that overshot): the stream goes
+    on at that limit, not above it, so the checker is never what ends the episode."""
+    cfg = load_config(CONFIG_DIR / "sim.yaml", [f"{k}={v}" for k, v in JOINT_SWEEP.items()])
+    motion = MotionController(cfg)
+    streamer, kin = motion.streamer, motion.kinematics
+    home = np.asarray(cfg.robot.home_joints_rad, dtype=float)
+    motion.reset(home)
+    radius = float(np.hypot(*kin.fk(home).translation[:2]))
+    too_fast = np.array([2.0 * streamer.max_tool_speed_m_s / radius, 0, 0, 0, 0, 0])
+    motion.rebase(home, too_fast)
+    dt = cfg.robot.servo_period_s
+    tool_speed = np.linalg.norm(kin.fk(home + streamer.velocity * dt).translation - kin.fk(home).translation) / dt
+    assert tool_speed <= streamer.max_tool_speed_m_s * (1 + 1e-9) and streamer.velocity[0] > 0
