@@ -65,6 +65,7 @@ class ServoRunner(Protocol):
     faulted: bool
     stopped_at_rest: bool
     overruns: int
+    rebases: int  # ticks after a gap that went on from the arm's measured state
     stop_started_ns: int
 
     @property
