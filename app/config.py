@@ -210,7 +210,7 @@ class ControllerConfig:
     # A policy chunk whose observation is older than this when its first action would start is refused (a
     # controlled stop): the world it was computed for is gone. Above any chunk time measured on these machines.
     max_chunk_age_s: float = field(default=1.0, metadata=_check(0.05, 10.0))
-    # A gap between two servo ticks (on CLOCK_BOOTTIME, which counts a suspend; cross-checked with the feedback
+    # A gap between two ServoJ sends (on CLOCK_BOOTTIME, which counts a suspend; cross-checked with the feedback
     # packets' own clock) longer than this ends the episode with Stop() where the arm is: its state is no longer
     # known well enough to brake along a plan. A shorter gap over 1.5 servo periods re-bases the stream instead.
     max_gap_s: float = field(default=0.1, metadata=_check(0.02, 1.0))

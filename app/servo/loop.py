@@ -153,7 +153,7 @@ class ServoLoop:
         self._last_sent: np.ndarray | None = None
         self._sent_before_last: np.ndarray | None = None
         self._cut_braking = threading.Event()
-        self._stop_in_place = False  # a tracking error: Stop() at once, no braking along the plan
+        self._stop_in_place = False  # a tracking error or a gap: Stop() at once, no braking along the plan
         self._following_key: tuple | None = None  # what the executing action passes towards (None: unknown)
         self._stop_request: tuple[str, bool] | None = None
         self._sent_boot_ns = self._sent_ns = 0  # when the last ServoJ went out: CLOCK_BOOTTIME, monotonic (0: none)
