@@ -248,17 +248,32 @@ def test_recording_readable_after_a_crash_of_the_episode_loop(tmp_path, monkeypa
 
 class SidewaysEngine(SleepingEngine):
     """Chunks that move the tool sideways (base y) at ``pace_m_s``, reversing every chunk: from rest after
-    each inference wait in vanilla, through a reversal at each chunk's start in every mode."""
+    each inference wait in vanilla, through a reversal at each chunk's start in every mode. A chunk whose
+    observation saw the tool more than half a chunk's travel from the episode's starting y heads back: at a pace
+    the arm cannot catch up with, a chunk that starts from the measured pose may only slow the arm down, and
+    alternation alone walked the tool out of reach (an IKError on a loaded machine)."""
 
     pace_m_s = 0.1
 
     def __init__(self, cfg, settings):
         super().__init__(cfg, settings, *FAST)
+        self._start_y = None
+        self._heading = {}  # chunk id -> +1 or -1 (base y)
+
+    def start_chunk(self, observation, *args, **kwargs):
+        y = float(observation["observation.state"][1])  # tool_position comes first in the state
+        self._start_y = y if self._start_y is None else self._start_y
+        p = self.cfg.policy
+        half_chunk_m = self.pace_m_s * p.executed_actions / p.action_rate_hz / 2
+        alternate = 1.0 if self._next_id % 2 == 0 else -1.0
+        offset = y - self._start_y
+        self._heading[self._next_id] = -float(np.sign(offset)) if abs(offset) > half_chunk_m else alternate
+        return super().start_chunk(observation, *args, **kwargs)
 
     def _chunk(self, chunk_id):
         p = self.cfg.policy
         actions = np.zeros((p.chunk_size, p.features.action_dim))
-        sign = 1.0 if chunk_id % 2 == 0 else -1.0
+        sign = self._heading[chunk_id]
         steps = np.arange(1, p.chunk_size + 1)
         actions[:, p.features.action_layout.translation[1]] = sign * self.pace_m_s / p.action_rate_hz * steps
         actions[:, list(p.features.action_layout.gripper)] = 0.5
