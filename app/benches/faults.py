@@ -3,9 +3,9 @@
 Each row is one episode of its own process (``python -m app.benches.faults episode ...``)
 against a mock controller the bench starts (a child process). The stand-in policy sweeps joint 1
 back and forth at 80% of its velocity limit (or of the tool-speed limit, where that is stricter),
-so braking is real. About 1.5 s in, the fault is
-injected: by the mock (``MockController`` fault injection), inside the episode's process (a
-camera, the gripper, the disk, the policy, the operator), or from outside (signals, killing the
+so braking is real. 1.5 s into the motion (from the first ServoJ the mock receives, or the first action the
+episode executes), the fault is injected: by the mock (``MockController`` fault injection), inside the
+episode's process (a camera, the gripper, the disk, the policy, the operator), or from outside (signals, killing the
 main or the controller process). Then, per row:
 
 - detected after: from the first evidence of the fault reaching the app to the first command of the
@@ -18,10 +18,10 @@ main or the controller process). Then, per row:
   silent, the last frame or status PDO the app received; for a SIGKILL, the moment the killed process
   had exited as the survivor sees it (its pidfd turns readable once every thread is gone; the kernel
   frees a large process's memory first, which takes a while on a loaded machine); for a policy fault (a NaN, an
-  unreachable or out-of-box target, a failing inference), the release of the first chunk carrying it
-  (a stalled one: its request); for a CAN bus-off, python-can's receive thread failing on it (a send
-  fails at once, but the app sends only when the gripper's target changes); for a hung controller
-  process, its last ServoJ the mock received;
+  unreachable or out-of-box target, a failing inference), the release of the first actions carrying it
+  (urgent or tail: an out-of-box target is first released with the tail; a stalled chunk: its request);
+  for a CAN bus-off, python-can's receive thread failing on it (a send fails at once, but the app sends
+  only when the gripper's target changes); for a hung controller process, its last ServoJ the mock received;
   otherwise the injection. Where
   no command of the stop reached the mock within a servo period of the app's decision (the link was
   down or blocked), the controller process's own stamp of its decision is shown, marked ``*``;
@@ -212,6 +212,9 @@ def _sweep_engine(cfg: Config, case: FaultCase):
                     actions[:, :3] = [0.34, 0.8, 0.48]
                 if fail["box"]:
                     actions[:, 2] = -0.05 * steps  # the executed actions go down through the box floor
+                    # the sweep keeps the tool's height: the first action below the floor carries the fault
+                    below = tool.translation[2] + actions[:, 2] < lim.workspace_min_m[2]
+                    fail["box_first_action"] = int(np.argmax(below))
             if fail["nan"]:
                 actions[:, 0] = np.nan
             actions[:, -1] = 0.5 + 0.4 * sign
@@ -219,13 +222,16 @@ def _sweep_engine(cfg: Config, case: FaultCase):
 
         def _compute(self, handle) -> None:
             faulty = any(fail[k] for k in ("nan", "ik", "box", "fails", "stalls"))
-            requested_ns = time.monotonic_ns()
+            if fail["stalls"]:  # a stalled chunk never returns: its request is the evidence
+                fail.setdefault("evidence_ns", time.monotonic_ns())
             try:
                 super()._compute(handle)
             finally:
-                if faulty and "evidence_ns" not in fail:  # the first faulty chunk reached the app: released or failed
-                    fail["evidence_ns"] = requested_ns if fail["stalls"] else (handle.times.urgent_release_ns
-                                                                               or time.monotonic_ns())  # fmt: skip
+                if faulty and "evidence_ns" not in fail:  # the first faulty actions reached the app, or its failure
+                    times = handle.times
+                    in_tail = fail["box"] and fail["box_first_action"] >= handle.num_urgent
+                    released = times.tail_release_ns if in_tail else times.urgent_release_ns
+                    fail["evidence_ns"] = released or time.monotonic_ns()
 
     engine = SweepEngine(cfg, EngineSettings.from_config(cfg), 0.03, 0.005)
     return engine, fail
@@ -270,10 +276,17 @@ def run_fault_episode(args) -> int:
         elif what == "operator":
             runner.request_stop("operator stop")
 
-    if case.where == "episode":
-        threading.Timer(INJECT_AT_S, inject).start()
+    moving = threading.Event()
+
+    def on_status(chunks: int, executed: int, aal_ms, warning) -> None:
+        # INJECT_AT_S into the motion, as the bench times the faults it injects from outside (not into a start-up
+        # that a loaded machine makes longer: the fault would hit the first chunk, before the arm moves)
+        if executed and case.where == "episode" and not moving.is_set():
+            moving.set()
+            threading.Timer(INJECT_AT_S, inject).start()
+
     try:  # long enough for a fault defined by silence to be seen (inference_stall_s may exceed EPISODE_S)
-        result = runner.run(max(EPISODE_S, INJECT_AT_S + _budget_s(cfg, case) + 1.0))
+        result = runner.run(max(EPISODE_S, INJECT_AT_S + _budget_s(cfg, case) + 1.0) + 1.0, on_status=on_status)
     finally:
         engine.close()
         hw.close()
@@ -340,14 +353,18 @@ def stop_distance(v0, a0, a_max, j_max) -> np.ndarray:
 
 
 def commanded_state(targets: np.ndarray, k: int, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(position, velocity, acceleration) of the command stream at command ``k``: finite differences of
-    the ServoJ targets at the servo period (Ruckig's grid), velocity taken at the command itself."""
-    c = targets[max(k - 2, 0) : k + 1]
-    while len(c) < 3:
+    """(position, velocity, acceleration) of the command stream at command ``k``: the cubic through the last
+    four ServoJ targets at the servo period (Ruckig's grid; its plans are cubic in time, so this is exact
+    within one jerk phase), its derivatives taken at the command itself. A second difference alone is the
+    acceleration a period earlier: under the jerk limit that is 0.3 rad/s^2 short, and a braking that starts
+    while the arm accelerates hard would be judged against too short a distance."""
+    c = targets[max(k - 3, 0) : k + 1]
+    while len(c) < 4:
         c = np.vstack([c[:1], c])
-    a = (c[2] - 2 * c[1] + c[0]) / period_s**2
-    v = (c[2] - c[1]) / period_s + a * period_s / 2
-    return c[2], v, a
+    jerk = (c[3] - 3 * c[2] + 3 * c[1] - c[0]) / period_s**3
+    a = (c[3] - 2 * c[2] + c[1]) / period_s**2 + jerk * period_s
+    v = (c[3] - c[2]) / period_s + a * period_s / 2 - jerk * period_s**2 / 6
+    return c[3], v, a
 
 
 def allowed_distance(cfg: Config, v0: np.ndarray, a0: np.ndarray, measured_speed, extra_s: float = 0.0) -> np.ndarray:

@@ -20,10 +20,13 @@ LINK_POINTS = {"elbow": "Link3", "wrist": "Link5", "flange": FLANGE_FRAME}
 
 
 class IKError(MotionStopped):
-    """No joint solution reaches the target; carries the residual of the best attempt."""
+    """No joint solution reaches the target; carries the residual of the best attempt (or, for a target beyond
+    the arm's reach, how far beyond it is: no attempt is made, and the rotation's residual is None)."""
 
-    def __init__(self, message: str, position_error_m: float, rotation_error_rad: float):
-        super().__init__(f"{message} (residual {position_error_m:.2e} m, {rotation_error_rad:.2e} rad)")
+    def __init__(self, message: str, position_error_m: float, rotation_error_rad: float | None):
+        residual = f"{position_error_m:.2e} m" if rotation_error_rad is None else \
+            f"{position_error_m:.2e} m, {rotation_error_rad:.2e} rad"  # fmt: skip
+        super().__init__(f"{message} (residual {'at least ' if rotation_error_rad is None else ''}{residual})")
         self.position_error_m = position_error_m
         self.rotation_error_rad = rotation_error_rad
 
@@ -49,6 +52,8 @@ class Nova2Kinematics:
         lengths = [np.linalg.norm(self.model.jointPlacements[k].translation) for k in range(2, self.model.njoints)]
         tool_length = float(np.linalg.norm(self.model.frames[self.tool_frame].placement.translation))
         self.reach_m = np.array([sum(lengths[j:]) + tool_length for j in range(self.model.nq)])
+        # joint 1's origin is fixed in the base: every point of the arm is within reach_m[0] of it
+        self._base_joint_origin = self.model.jointPlacements[1].translation.copy()
         self.data = self.model.createData()
         if joint_limits_rad is None:
             self.lower = self.model.lowerPositionLimit.copy()
@@ -95,8 +100,13 @@ class Nova2Kinematics:
         """Damped least squares on the SE(3) error, warm-started from ``q_seed``, within limits.
 
         The damping grows as the manipulability falls, so steps stay bounded near singularities.
-        Raises :class:`IKError` unless the result is within both tolerances.
+        Raises :class:`IKError` unless the result is within both tolerances; at once for a target beyond the
+        arm's reach, which the iterations cannot reach either (200 of them cost tens of ms in a servo tick).
         """
+        distance = float(np.linalg.norm(target.translation - self._base_joint_origin))
+        if distance > self.reach_m[0]:
+            raise IKError(f"IK target {distance:.3f} m from joint 1, beyond the arm's reach of {self.reach_m[0]:.3f} m",
+                          distance - float(self.reach_m[0]), None)  # fmt: skip
         q = np.clip(np.asarray(q_seed, dtype=float), self.lower, self.upper)
         model, data, frame = self.model, self.data, self.tool_frame
         damping_max, manip_threshold = 1e-4, 1e-3

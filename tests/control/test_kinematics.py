@@ -1,6 +1,8 @@
 import numpy as np
 import pinocchio as pin
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.config import ToolOffset
 from app.control.kinematics import IKError, Nova2Kinematics
@@ -64,6 +66,28 @@ def test_unreachable_target_raises_with_residual():
     with pytest.raises(IKError, match="residual") as exc:
         kin.ik(far, np.zeros(6))
     assert exc.value.position_error_m > 0.5
+
+
+@settings(max_examples=300, deadline=None)
+@given(q=st.lists(st.floats(-2 * np.pi, 2 * np.pi), min_size=6, max_size=6),
+       tool=st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3))  # fmt: skip
+def test_every_pose_the_arm_can_take_is_within_the_reach_ik_refuses_beyond(q, tool):
+    """The reach bound refuses a target without iterating, so it must never refuse one the arm reaches."""
+    kin = Nova2Kinematics(ToolOffset(translation_m=tuple(tool)))
+    distance = np.linalg.norm(kin.fk(np.array(q)).translation - kin.model.jointPlacements[1].translation)
+    assert distance <= kin.reach_m[0] * (1 + 1e-12)
+
+
+def test_a_target_beyond_the_reach_is_refused_at_once(monkeypatch):
+    kin = Nova2Kinematics()
+    calls = []
+    real = pin.framesForwardKinematics
+    monkeypatch.setattr(pin, "framesForwardKinematics", lambda *a: calls.append(1) or real(*a))
+    far = pin.SE3(np.eye(3), np.array([0.34, 0.8, 0.48]))  # the fault bench's target: 0.91 m from joint 1
+    with pytest.raises(IKError, match="beyond the arm's reach of 0.742 m") as exc:
+        kin.ik(far, np.zeros(6))
+    assert calls == []  # no iteration: 200 of them cost tens of ms in a servo tick
+    assert exc.value.position_error_m == pytest.approx(0.906 - 0.742, abs=2e-3)
 
 
 def test_jacobian_and_manipulability():

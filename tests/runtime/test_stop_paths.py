@@ -465,6 +465,29 @@ def test_the_allowed_stop_is_the_time_optimal_jerk_limited_one():
     assert stop_distance(1.0, 3.0, 4.0, 40.0)[0] > stop_distance(1.0, 0.0, 4.0, 40.0)[0]
 
 
+def test_the_commanded_state_is_ruckig_s_at_the_command_while_the_jerk_acts():
+    """The bench brakes from the commanded state it reads off the wire: while the acceleration still ramps (jerk
+    limit), it is the acceleration at the command, not a period earlier."""
+    from ruckig import InputParameter, Ruckig, Trajectory
+
+    from app.benches.faults import commanded_state
+
+    inp = InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position = [0.5]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.57], [4.0], [40.0]
+    trajectory = Trajectory(1)
+    Ruckig(1).calculate(inp, trajectory)
+    period = 0.008
+    # as the mock receives them: degrees to four decimals
+    targets = np.array([[np.radians(round(np.degrees(trajectory.at_time(i * period)[0][0]), 4))] for i in range(12)])
+    for k in (4, 6, 8):  # the acceleration ramps for the first 0.1 s
+        _, v, a = commanded_state(targets, k, period)
+        _, v_true, a_true = (x[0] for x in trajectory.at_time(k * period))
+        assert a[0] == pytest.approx(a_true, abs=0.15), k  # 0.15: the wire's rounding, third-differenced
+        assert v[0] == pytest.approx(v_true, abs=2e-3), k
+
+
 def test_the_readme_fault_table_is_the_generated_one():
     from app.benches.faults import markdown_table
 
