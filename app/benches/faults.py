@@ -67,6 +67,7 @@ from app.config import CONFIG_DIR, Config, load_config
 
 INJECT_AT_S = 1.5
 EPISODE_S = 6.0
+START_UP_S = 3.0  # the most an episode's start (controller process, first chunk) takes on a loaded machine
 SWEEP_SPEED_FRACTION = 0.8
 MOCK_LAG_S = 0.01  # the mock's tracking lag (MockSettings.tracking_lag_s): the arm's own share of braking
 REST_SPEED_RAD_S = 1e-3
@@ -286,7 +287,8 @@ def run_fault_episode(args) -> int:
             threading.Timer(INJECT_AT_S, inject).start()
 
     try:  # long enough for a fault defined by silence to be seen (inference_stall_s may exceed EPISODE_S)
-        result = runner.run(max(EPISODE_S, INJECT_AT_S + _budget_s(cfg, case) + 1.0) + 1.0, on_status=on_status)
+        # + START_UP_S: the injection counts from the first action, the episode's time from its start
+        result = runner.run(max(EPISODE_S, INJECT_AT_S + _budget_s(cfg, case) + 1.0) + START_UP_S, on_status=on_status)
     finally:
         engine.close()
         hw.close()
@@ -540,7 +542,10 @@ def run_case(cfg_path: Path, case: FaultCase, workdir: Path) -> dict:
                 proc.wait(10)
             if packet_log is not None:
                 packet_log.close()
-        injected_ns = int((out / "injected_ns").read_text()) if (out / "injected_ns").exists() else 0
+        if not (out / "injected_ns").exists():  # an episode that injects itself ended before the arm moved 1.5 s
+            raise EpisodeDidNotStart(f"{case.name}: the episode ended before the injection: "
+                                     f"{(stdout + stderr).strip()[-500:]}")  # fmt: skip
+        injected_ns = int((out / "injected_ns").read_text())
         stops = mock.call("arrivals", "stop", injected_ns)
         all_servoj_ns = np.asarray(mock.call("arrivals", "servoj"), dtype=np.int64)  # every one: ids count from 1
         servoj_ns, targets = _servoj_targets(mock.call("snapshot", 1000)["commands"], all_servoj_ns.tolist())

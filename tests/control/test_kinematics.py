@@ -83,7 +83,7 @@ def test_a_target_beyond_the_reach_is_refused_at_once(monkeypatch):
     calls = []
     real = pin.framesForwardKinematics
     monkeypatch.setattr(pin, "framesForwardKinematics", lambda *a: calls.append(1) or real(*a))
-    far = pin.SE3(np.eye(3), np.array([0.34, 0.8, 0.48]))  # the fault bench's target: 0.91 m from joint 1
+    far = pin.SE3(np.eye(3), np.array([0.34, 0.8, 0.48]))  # 0.91 m from joint 1
     with pytest.raises(IKError, match="beyond the arm's reach of 0.742 m") as exc:
         kin.ik(far, np.zeros(6))
     assert calls == []  # no iteration: 200 of them cost tens of ms in a servo tick

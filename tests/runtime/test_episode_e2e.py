@@ -247,7 +247,7 @@ def test_recording_readable_after_a_crash_of_the_episode_loop(tmp_path, monkeypa
 
 
 class SidewaysEngine(SleepingEngine):
-    """Chunks that move the tool sideways (base y) at ``pace_m_s``, reversing every chunk: from rest after
+    """Chunks that move the tool sideways (base y) at ``pace_m_s``, reversing chunk by chunk: from rest after
     each inference wait in vanilla, through a reversal at each chunk's start in every mode. A chunk whose
     observation saw the tool more than half a chunk's travel from the episode's starting y heads back: at a pace
     the arm cannot catch up with, a chunk that starts from the measured pose may only slow the arm down, and
