@@ -24,9 +24,9 @@ class IKError(MotionStopped):
     the arm's reach, how far beyond it is: no attempt is made, and the rotation's residual is None)."""
 
     def __init__(self, message: str, position_error_m: float, rotation_error_rad: float | None):
-        residual = f"{position_error_m:.2e} m" if rotation_error_rad is None else \
+        residual = f"at least {position_error_m:.2e} m" if rotation_error_rad is None else \
             f"{position_error_m:.2e} m, {rotation_error_rad:.2e} rad"  # fmt: skip
-        super().__init__(f"{message} (residual {'at least ' if rotation_error_rad is None else ''}{residual})")
+        super().__init__(f"{message} (residual {residual})")
         self.position_error_m = position_error_m
         self.rotation_error_rad = rotation_error_rad
 
