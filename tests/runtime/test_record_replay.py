@@ -2,12 +2,14 @@
 the stored actions are the hand's motion exactly (absolute, configured frame and units), and replaying them, with
 nova-uad's replay and with LeRobot's own lerobot-replay, drives the arm along the recorded path."""
 
+import ctypes
 import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -17,7 +19,8 @@ import pytest
 from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.dobot.feedback import FeedbackClient
-from drivers.mock.controller import MockController, MockSettings
+from drivers.mock.controller import MockSettings
+from drivers.mock.process import MockProcess
 from tests.cli import run_cli
 from tests.headroom import TIMING_HEADROOM_ARGS
 
@@ -122,9 +125,17 @@ def path_distance(points, path):
 
 
 def servoj_joints(mock, count):
-    """The joints (rad) of the last ``count`` ServoJ the mock received."""
-    texts = [c for c in mock.snapshot(100000)["commands"] if c.lower().startswith("servoj")][-count:]
+    """The joints (rad) of the last ``count`` ServoJ the mock (a MockProcess) received."""
+    texts = [c for c in mock.call("snapshot", 100000)["commands"] if c.lower().startswith("servoj")][-count:]
     return [np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]]) for t in texts]
+
+
+def hold_the_gil(seconds: float) -> float:
+    """Sleep ``seconds`` in a C call that keeps this process's GIL (no other thread of it runs meanwhile); the seconds
+    it took."""
+    start = time.monotonic()
+    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
+    return time.monotonic() - start
 
 
 def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(recorded, tmp_path):
@@ -136,20 +147,30 @@ def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(reco
     actions, states = episode(root, 0)
     cfg = load_config(CONFIG_DIR / "sim.yaml")
     kin = kinematics()
-    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
+    # The mock in its own process, as the real controller is. The replaying process pauses 0.3 s mid-motion (its GIL
+    # held, as a full garbage collection of a large heap holds it: 0.25 s seen in the suite): the actions queued
+    # ahead (0.5 s of them) and the servo loop in its own process keep the arm on the path. A mock in this process
+    # would stall with it, and the servo loop would go on after the gap from the arm's measured state, off the path
+    # (2 mm in CI), or stop the arm on the gap.
+    held = []
+    pause = threading.Timer(2.4, lambda: held.append(hold_the_gil(0.3)))
+    with MockProcess(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
         robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
                                             calibration_dir=tmp_path))  # fmt: skip
         robot.connect()
         try:
             robot.move_to_joints(start_joints(robot, states[0], NAMES))  # the known start alignment
             since = time.monotonic_ns()
+            pause.start()
             replay_actions(robot, actions, NAMES, FPS)
-            at_rest = kin.fk(np.asarray(mock.snapshot()["q"]))
+            at_rest = kin.fk(np.asarray(mock.call("snapshot")["q"]))
         finally:
+            pause.cancel()
             robot.disconnect()
+        assert held and held[0] >= 0.3, f"the replaying process paused {held} s: nothing tested"
         # What the deployment path sent (IK, streamer, safety checker -> ServoJ), as the controller received it.
-        commanded = [kin.fk(q) for q in servoj_joints(mock, len(mock.arrivals("servoj", since)))]
-        assert mock.alarms() == []
+        commanded = [kin.fk(q) for q in servoj_joints(mock, len(mock.call("arrivals", "servoj", since)))]
+        assert mock.call("alarms") == []
     path = np.array([p.translation for p in commanded])
     recorded_path = np.vstack([states[:, :3], actions[-1:, :3]])
     recorded_rotation = np.vstack([states[:, 3:6], actions[-1:, 3:6]])
