@@ -12,8 +12,9 @@ from lerobot_robot_dobot_nova2 import DobotNova2, DobotNova2Config
 from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from app.runtime.action_stream import StreamStopped
-from drivers.mock.controller import MockController, MockSettings
+from drivers.mock.controller import MockSettings
 from tests.headroom import TIMING_HEADROOM
+from tests.mock_child import MockInChild
 
 STATE = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
 
@@ -21,7 +22,7 @@ STATE = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
 @pytest.fixture
 def controller():
     cfg = load_config(CONFIG_DIR / "sim.yaml")
-    with MockController(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as m:
+    with MockInChild(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as m:
         yield m
 
 

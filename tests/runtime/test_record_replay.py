@@ -20,9 +20,9 @@ from app.config import CONFIG_DIR, load_config
 from app.control.kinematics import Nova2Kinematics
 from drivers.dobot.feedback import FeedbackClient
 from drivers.mock.controller import MockSettings
-from drivers.mock.process import MockProcess
 from tests.cli import run_cli
 from tests.headroom import TIMING_HEADROOM_ARGS
+from tests.mock_child import MockInChild
 
 CLI = [sys.executable, "-m", "app.cli"]
 NAMES = ["x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad", "gripper"]
@@ -125,8 +125,8 @@ def path_distance(points, path):
 
 
 def servoj_joints(mock, count):
-    """The joints (rad) of the last ``count`` ServoJ the mock (a MockProcess) received."""
-    texts = [c for c in mock.call("snapshot", 100000)["commands"] if c.lower().startswith("servoj")][-count:]
+    """The joints (rad) of the last ``count`` ServoJ the mock received."""
+    texts = [c for c in mock.snapshot(100000)["commands"] if c.lower().startswith("servoj")][-count:]
     return [np.radians([float(v) for v in t[t.index("(") + 1 : t.index(")")].split(",")[:6]]) for t in texts]
 
 
@@ -154,7 +154,7 @@ def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(reco
     # (2 mm in CI), or stop the arm on the gap.
     held = []
     pause = threading.Timer(2.4, lambda: held.append(hold_the_gil(0.3)))
-    with MockProcess(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
+    with MockInChild(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
         robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
                                             calibration_dir=tmp_path))  # fmt: skip
         robot.connect()
@@ -163,14 +163,14 @@ def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(reco
             since = time.monotonic_ns()
             pause.start()
             replay_actions(robot, actions, NAMES, FPS)
-            at_rest = kin.fk(np.asarray(mock.call("snapshot")["q"]))
+            at_rest = kin.fk(np.asarray(mock.snapshot()["q"]))
         finally:
             pause.cancel()
             robot.disconnect()
         assert held and held[0] >= 0.3, f"the replaying process paused {held} s: nothing tested"
         # What the deployment path sent (IK, streamer, safety checker -> ServoJ), as the controller received it.
-        commanded = [kin.fk(q) for q in servoj_joints(mock, len(mock.call("arrivals", "servoj", since)))]
-        assert mock.call("alarms") == []
+        commanded = [kin.fk(q) for q in servoj_joints(mock, len(mock.arrivals("servoj", since)))]
+        assert mock.alarms() == []
     path = np.array([p.translation for p in commanded])
     recorded_path = np.vstack([states[:, :3], actions[-1:, :3]])
     recorded_rotation = np.vstack([states[:, 3:6], actions[-1:, 3:6]])
