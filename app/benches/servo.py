@@ -71,6 +71,7 @@ class ThreadedServoLoop(ServoLoop):
     def controller_figures(self) -> dict:
         return {"process": False, "realtime": "a thread of the main process", "realtime_granted": False,
                 "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run, "rebases": self.rebases,
+                "over_margin_plans": self.motion.streamer.over_margin_plans,
                 "cpu_percent": round(100.0 * self.cpu_s / self.wall_s, 2) if self.wall_s else 0.0,
                 "stop_started_ns": self.stop_started_ns}  # fmt: skip
 

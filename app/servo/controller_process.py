@@ -394,6 +394,7 @@ class Controller:
         loop.streaming_ended = lambda: ex.__setitem__("servo_active", 0)
         loop.run()
         ex["overruns"], ex["longest_overrun_run"], ex["rebases"] = loop.overruns, loop.longest_overrun_run, loop.rebases
+        ex["over_margin_plans"] = loop.motion.streamer.over_margin_plans
         ex["cpu_s"], ex["wall_s"] = time.process_time() - cpu0, time.monotonic() - wall0
         ex["stop_started_ns"] = loop.stop_started_ns
         ex["faulted"], ex["at_rest"] = loop.faulted, loop.stopped_at_rest
@@ -749,6 +750,7 @@ class ServoSession:
         self.overruns = 0
         self.longest_overrun_run = 0
         self.rebases = 0
+        self.over_margin_plans = 0
         self.stop_started_ns = 0
         self.cpu_percent = 0.0
         self.realtime = controller.realtime
@@ -779,7 +781,8 @@ class ServoSession:
     def controller_figures(self) -> dict:
         return {"process": True, "realtime": self.realtime, "realtime_granted": self.controller.realtime_granted,
                 "overruns": self.overruns, "longest_overrun_run": self.longest_overrun_run, "rebases": self.rebases,
-                "cpu_percent": round(self.cpu_percent, 2), "stop_started_ns": self.stop_started_ns}  # fmt: skip
+                "over_margin_plans": self.over_margin_plans, "cpu_percent": round(self.cpu_percent, 2),
+                "stop_started_ns": self.stop_started_ns}  # fmt: skip
 
     # ------------------------------------------------------------------ chunks in
     def offer_chunk(self, handle, q_reference: np.ndarray, request_ns: int, skip: int = 0) -> None:
@@ -873,7 +876,7 @@ class ServoSession:
                 self.stop_reason = x.text(ex["servo_reason"])
                 self.faulted, self.stopped_at_rest = bool(ex["faulted"]), bool(ex["at_rest"])
                 self.overruns, self.longest_overrun_run = int(ex["overruns"]), int(ex["longest_overrun_run"])
-                self.rebases = int(ex["rebases"])
+                self.rebases, self.over_margin_plans = int(ex["rebases"]), int(ex["over_margin_plans"])
                 self.stop_started_ns = int(ex["stop_started_ns"])
                 wall = float(ex["wall_s"])
                 self.cpu_percent = 100.0 * float(ex["cpu_s"]) / wall if wall > 0 else 0.0

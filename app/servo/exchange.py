@@ -84,7 +84,7 @@ def exchange_dtype(horizon: int, action_dim: int) -> np.dtype:
         ("executed_count", "<u8"), ("executed", executed, (EXECUTED_RING,)),
         ("tick_count", "<u8"), ("ticks", tick, (TICK_RING,)),
         ("last_command", "<f8", (6,)), ("has_last_command", "u1"),
-        ("overruns", "<i8"), ("longest_overrun_run", "<i4"), ("rebases", "<i8"),
+        ("overruns", "<i8"), ("longest_overrun_run", "<i4"), ("rebases", "<i8"), ("over_margin_plans", "<i8"),
         ("realtime", TEXT), ("cpu_s", "<f8"), ("wall_s", "<f8"), ("stop_started_ns", "<i8"),
     ])  # fmt: skip
 

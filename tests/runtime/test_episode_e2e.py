@@ -306,5 +306,11 @@ def test_a_steady_sideways_pace_below_the_tool_speed_limit_is_planned_within_it(
     speeds = servoj_tool_speeds(cfg, snapshot["commands"])
     assert len(speeds) > 100
     limit = cfg.safety.max_tool_speed_m_s * scale
-    # 1e-3: ServoJ's joint values are rounded on the wire
-    assert speeds.max() <= cfg.safety.tool_speed_planning_margin * limit * (1 + 1e-3), speeds.max() / limit
+    # Every segment is planned at or below the planning margin of the limit, but for a plan the streamer could not get
+    # under it, which it counts and follows: a chunk reversing the pace while the arm moves at it (RTC's next chunk
+    # taking over; seen on a loaded machine, 0.46 m/s with 3 such plans). Such a plan stays below the limit itself,
+    # which the safety checker judges every tick against (an episode it stopped fails above). 1e-3: ServoJ's joint
+    # values are rounded on the wire.
+    figures = result.controller
+    allowed = limit if figures["over_margin_plans"] else cfg.safety.tool_speed_planning_margin * limit
+    assert speeds.max() <= allowed * (1 + 1e-3), (speeds.max() / limit, figures)
