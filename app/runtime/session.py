@@ -217,7 +217,7 @@ def summarize(result, out=print) -> None:
     c = result.controller
     where = f"controller process ({c['realtime']}), CPU {c['cpu_percent']:.1f}%" if c["process"] else c["realtime"]
     out(f"  servo loop: {where}, {c['overruns']} overruns, {c.get('rebases', 0)} re-based after a gap, "
-        f"{c.get('over_margin_plans', 0)} plans above the planning margin")  # fmt: skip
+        f"{c.get('over_margin_plans', 0)} plans not brought under the planning margin")  # fmt: skip
     out(f"  stop: {result.stop_reason} ({'at rest' if result.stopped_at_rest else 'NOT at rest'})")
     if result.recording:
         out(f"  recording: {result.recording}  (open with: rerun {result.recording})")

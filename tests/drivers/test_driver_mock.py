@@ -193,12 +193,16 @@ def test_packets_that_arrived_on_time_are_fresh_after_the_reader_thread_was_kept
             arm.state()
             start_ns = time.monotonic_ns()
             math.factorial(150_000)  # holds the GIL throughout: the feedback thread cannot run
-            held_s = (time.monotonic_ns() - start_ns) / 1e9
+            end_ns = time.monotonic_ns()
+            held_s = (end_ns - start_ns) / 1e9
             assert held_s > 0.25, f"the GIL was held only {held_s:.3f} s: nothing tested"
             # The newest of the packets that waited: the mock sends one right after each physics step it logs, so
-            # the packet of the step before its last one had arrived (a bound that does not depend on when the
-            # mock's process was scheduled, which a fixed age does on a loaded machine).
-            sent_by_ns = mock.call("motion", start_ns)[-2][0]
+            # by the end of the hold the packet of the step before the last one logged by then had arrived (a bound
+            # that does not depend on when the mock's process was scheduled, which a fixed age does on a loaded
+            # machine). Not a step logged after the hold: the feedback thread, running again, takes those in on its
+            # own time, and state() needs no packet newer than the staleness limit asks for (it failed so once, a
+            # step logged 0.11 s after the packet state() had, within that limit).
+            sent_by_ns = [step[0] for step in mock.call("motion", start_ns) if step[0] <= end_ns][-2]
             assert arm.state().received_ns >= sent_by_ns
             mock.call("stall_feedback")
             assert wait_until(lambda: _raises(arm.state, StaleFeedbackError), 2)  # a silent controller still is

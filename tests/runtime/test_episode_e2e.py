@@ -307,10 +307,13 @@ def test_a_steady_sideways_pace_below_the_tool_speed_limit_is_planned_within_it(
     assert len(speeds) > 100
     limit = cfg.safety.max_tool_speed_m_s * scale
     # Every segment is planned at or below the planning margin of the limit, but for a plan the streamer could not get
-    # under it, which it counts and follows: a chunk reversing the pace while the arm moves at it (RTC's next chunk
-    # taking over; seen on a loaded machine, 0.46 m/s with 3 such plans). Such a plan stays below the limit itself,
-    # which the safety checker judges every tick against (an episode it stopped fails above). 1e-3: ServoJ's joint
-    # values are rounded on the wire.
+    # under it, which it counts and follows: in RTC, a next chunk taking over mid-motion reverses the pace while the
+    # arm moves at it (beside a busy core: 1 or 2 such plans in 7 of 12 RTC runs, 3 at most, 0.46 m/s; none in 36 runs
+    # of the other modes, whose chunks start where the last one ended). At most one per chunk taking over; the limit
+    # itself still holds, which the safety checker also judges every tick against (an episode it stopped fails above).
+    # 1e-3: ServoJ's joint values are rounded on the wire.
     figures = result.controller
+    takeovers = result.chunks - 1 if mode == "rtc" else 0
+    assert figures["over_margin_plans"] <= takeovers, (figures, result.chunks)
     allowed = limit if figures["over_margin_plans"] else cfg.safety.tool_speed_planning_margin * limit
     assert speeds.max() <= allowed * (1 + 1e-3), (speeds.max() / limit, figures)

@@ -21,7 +21,7 @@ from app.control.kinematics import Nova2Kinematics
 from drivers.dobot.feedback import FeedbackClient
 from drivers.mock.controller import MockSettings
 from tests.cli import run_cli
-from tests.headroom import TIMING_HEADROOM_ARGS
+from tests.headroom import TIMING_HEADROOM, TIMING_HEADROOM_ARGS
 from tests.mock_child import MockInChild
 
 CLI = [sys.executable, "-m", "app.cli"]
@@ -148,15 +148,16 @@ def test_round_trip_replay_follows_the_recorded_tool_trajectory_within_1_mm(reco
     cfg = load_config(CONFIG_DIR / "sim.yaml")
     kin = kinematics()
     # The mock in its own process, as the real controller is. The replaying process pauses 0.3 s mid-motion (its GIL
-    # held, as a full garbage collection of a large heap holds it: 0.25 s seen in the suite): the actions queued
+    # held, as a full garbage collection of a large heap holds it: 0.26 s seen in the suite): the actions queued
     # ahead (0.5 s of them) and the servo loop in its own process keep the arm on the path. A mock in this process
     # would stall with it, and the servo loop would go on after the gap from the arm's measured state, off the path
     # (2 mm in CI), or stop the arm on the gap.
     held = []
     pause = threading.Timer(2.4, lambda: held.append(hold_the_gil(0.3)))
     with MockInChild(MockSettings(initial_joints_rad=tuple(cfg.robot.home_joints_rad))) as mock:
+        # The path is judged, not timing: the pause must not read as stale feedback (sim: 0.2 s) either.
         robot = DobotNova2(DobotNova2Config(dashboard_port=mock.dashboard_port, feedback_port=mock.feedback_port,
-                                            calibration_dir=tmp_path))  # fmt: skip
+                                            calibration_dir=tmp_path, overrides=[*TIMING_HEADROOM]))  # fmt: skip
         robot.connect()
         try:
             robot.move_to_joints(start_joints(robot, states[0], NAMES))  # the known start alignment
