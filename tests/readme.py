@@ -14,6 +14,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +24,11 @@ from tests.headroom import with_headroom
 
 SECTIONS = {"Checking a machine (doctor)": 1, "Bring-up of a new arm (app/commands/bringup.py)": 1,
             "Calibration (calibration/)": 8}  # fmt: skip
+# The wrist camera's two lines run beside the others (each line has its own simulator; the overlay's writers take
+# turns), which takes the chain from about 180 s to 105; the tool offset, home and the workspace box (which must hold
+# home with the tool offset) follow both, as in the README, and the hand-eye lines see the README's tool.
+BESIDE = ("calibrate intrinsics --mock --camera wrist", "calibrate hand-eye --mock --camera wrist")
+AFTER_BOTH = ("calibrate tcp", "calibrate home", "calibrate workspace")
 # What the operator types: the home pose confirmed; on the mock, workspace corners placed around home.
 CORNERS = (HOME + [0.5, -0.3, 0.5, 0, 0, 0], HOME + [-0.5, 0.4, -0.5, 0, 0, 0])
 OPERATOR_INPUT = {
@@ -78,8 +84,18 @@ def run_readme_chain(base: Path) -> CalibratedCopy:
             path.unlink()  # start from an uncalibrated robot
     with_headroom(copy / "configs" / "sim.yaml")  # these lines check calibration, not timing
     make_tiny_policy(copy / "models" / "tiny-pi05", load_config(copy / "configs" / "sim.yaml"))
-    results = {}
-    for line in readme_commands():
-        stdin = next((text for key, text in OPERATOR_INPUT.items() if f" {key} " in f"{line} "), None)
-        results[line] = subprocess.run(argv(line), cwd=copy, input=stdin, capture_output=True, text=True, timeout=300)
-    return CalibratedCopy(copy, results)
+    lines = readme_commands()
+    beside = [line for line in lines if any(f" {cmd} " in f"{line} " for cmd in BESIDE)]
+    last = [line for line in lines if any(f" {cmd} " in f"{line} " for cmd in AFTER_BOTH)]
+    first = [line for line in lines if line not in beside and line not in last]
+    with ThreadPoolExecutor(1) as lane:
+        beside_done = lane.submit(lambda: {line: run_line(line, copy) for line in beside})
+        results = {line: run_line(line, copy) for line in first}
+        results |= beside_done.result()
+    results |= {line: run_line(line, copy) for line in last}
+    return CalibratedCopy(copy, {line: results[line] for line in lines})
+
+
+def run_line(line: str, cwd: Path) -> subprocess.CompletedProcess:
+    stdin = next((text for key, text in OPERATOR_INPUT.items() if f" {key} " in f"{line} "), None)
+    return subprocess.run(argv(line), cwd=cwd, input=stdin, capture_output=True, text=True, timeout=300)

@@ -175,3 +175,35 @@ def test_scaling_intrinsics_to_another_image_size_matches_the_resized_camera():
     scaled = scale_camera_matrix(scene.camera_matrix(640, 480), (640, 480), (224, 224))
     assert np.allclose(scaled, scene.camera_matrix(224, 224))
     assert np.allclose(scale_camera_matrix(scaled, (224, 224), (640, 480)), scene.camera_matrix(640, 480))
+
+
+def test_overlays_written_at_once_keep_every_update_and_every_previous_version(tmp_path):
+    # Two calibration commands may finish together (the suite runs the README's chain two lines at a time). Before,
+    # each read the overlay, merged and wrote it back: one's keys were lost, or its check folder was removed
+    # under it; backups stamped within the same second overwrote each other.
+    import threading
+
+    sim = CONFIG_DIR / "sim.yaml"
+    writers = 6
+    start = threading.Barrier(writers)
+    errors = []
+
+    def write(i):
+        start.wait()
+        try:
+            for j in range(3):  # each writer's keys under a camera of the sim and a tool block of its own
+                write_overlay(sim, "nova2-sim", {"camera_calibration": {("front", "wrist")[i % 2]: {"rms_px": j}}},
+                              f"writer{i}-{j}", {}, calibration_dir=tmp_path)  # fmt: skip
+        except Exception as exc:  # noqa: BLE001  the test reports every writer's failure
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(writers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    overlay = __import__("yaml").safe_load((tmp_path / "nova2-sim.yaml").read_text())
+    assert overlay["camera_calibration"] == {"front": {"rms_px": 2}, "wrist": {"rms_px": 2}}
+    assert set(overlay["calibration"]) == {f"writer{i}-{j}" for i in range(writers) for j in range(3)}
+    assert len(list(tmp_path.glob("nova2-sim.*.yaml.bak"))) == 3 * writers - 1  # each write but the first kept one

@@ -196,14 +196,13 @@ def test_packets_that_arrived_on_time_are_fresh_after_the_reader_thread_was_kept
             end_ns = time.monotonic_ns()
             held_s = (end_ns - start_ns) / 1e9
             assert held_s > 0.25, f"the GIL was held only {held_s:.3f} s: nothing tested"
-            # The newest of the packets that waited: the mock sends one right after each physics step it logs, so
-            # by the end of the hold the packet of the step before the last one logged by then had arrived (a bound
-            # that does not depend on when the mock's process was scheduled, which a fixed age does on a loaded
-            # machine). Not a step logged after the hold: the feedback thread, running again, takes those in on its
-            # own time, and state() needs no packet newer than the staleness limit asks for (it failed so once, a
-            # step logged 0.11 s after the packet state() had, within that limit).
-            sent_by_ns = [step[0] for step in mock.call("motion", start_ns) if step[0] <= end_ns][-2]
-            assert arm.state().received_ns >= sent_by_ns
+            # What state() promises: no raise, and a packet within the staleness limit of when it was judged, so one
+            # that arrived during the hold. Not the newest sent by then: the feedback thread, running again, may be
+            # taking in the waiting packets one at a time when state() is called, and state() needs no packet newer
+            # than the limit asks for (a bound on the newest failed so, twice on a loaded machine).
+            called_ns = time.monotonic_ns()
+            received_ns = arm.state().received_ns
+            assert received_ns > start_ns and received_ns >= called_ns - 0.2e9
             mock.call("stall_feedback")
             assert wait_until(lambda: _raises(arm.state, StaleFeedbackError), 2)  # a silent controller still is
         finally:

@@ -19,9 +19,9 @@ def test_link_delay_enters_aal_and_a_cut_link_stops_the_arm(remote_cfg, server, 
     address, engine = server
     base = dataclasses.replace(remote_cfg, safety=dataclasses.replace(remote_cfg.safety, inference_stall_s=2.0))
     direct = episode(client_cfg(base, address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 3.0)
-    # 50 ms each way: a round trip well above what the tiny model's chunk time varies by on a loaded machine
-    # (with 20 ms, +1.8 ms of AAL was once measured against the 2 ms asserted below)
-    delay_s = 0.05
+    # 100 ms each way: a round trip well above what the tiny model's chunk time varies by on a loaded machine
+    # (with 20 ms, +1.8 ms of AAL was once measured against the 2 ms asserted below; with 50 ms, +2.5 ms against 5)
+    delay_s = 0.1
     proxy = DelayProxy(address, delay_s=delay_s)
     try:
         delayed = episode(client_cfg(base, proxy.address, heartbeat_period_s=0.2, link_timeout_s=1.0), tmp_path, 3.0)
