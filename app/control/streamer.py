@@ -432,7 +432,10 @@ class ServoStreamer:
         """The trajectory the current input would give, computed without touching the streaming state
         (probing through ``update`` would make Ruckig take the next real update for an unchanged input)."""
         trajectory = Trajectory(DOFS)
-        result = self._otg.calculate(self._inp, trajectory)
+        try:
+            result = self._otg.calculate(self._inp, trajectory)
+        except ValueError:  # a result the binding has no name for (ruckig 0.19.4: -101, a plan longer than 7,600 s)
+            return None
         return trajectory if result in (Result.Working, Result.Finished) else None
 
     @staticmethod
@@ -442,7 +445,10 @@ class ServoStreamer:
 
     def step(self) -> np.ndarray:
         """Advance one servo period; returns the joint command to send now."""
-        result = self._otg.update(self._inp, self._out)
+        try:
+            result = self._otg.update(self._inp, self._out)
+        except ValueError as exc:  # see _plan
+            raise SafetyViolation(f"trajectory generation failed ({exc})") from None
         if result not in (Result.Working, Result.Finished):
             raise SafetyViolation(f"trajectory generation failed ({result})")
         if self._out.new_calculation and not self._extrema_within(self._out.trajectory, self.lower, self.upper):

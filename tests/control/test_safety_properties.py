@@ -152,3 +152,14 @@ def test_a_non_finite_following_action_keeps_the_plan_within_the_limits():
 
     segments = [(np.zeros(6), None, 0), (np.array([0.0, 0.0, 0.0, -1.0, 0.0, 0.0]), np.full(6, np.nan), 0)]
     hand_over_holds_the_limits(segments, [0.0, 1.0, 1.0, 0.0, 0.0, 0.0], 1.0)
+
+
+def test_a_plan_longer_than_ruckig_computes_is_no_plan_not_an_error():
+    """Hypothesis's falsifying example in a fresh clone's run: a 1 rad jump handed a following action, re-planned
+    for the tool-speed limit with ever longer durations (9,154 s asked), got a result code ruckig 0.19.4's Python
+    binding has no name for (-101, a trajectory longer than 7,600 s) as a ValueError out of the planning."""
+    from app.benches.safety import hand_over_holds_the_limits
+
+    segments = [(np.array([0.0, 0.0, 0.0, -1.0, 0.0, 0.0]), None, 0), (None, None, 0),
+                (np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(6), 0)]  # fmt: skip
+    hand_over_holds_the_limits(segments, [0.0, 0.0, -1.0, -1.0, 0.0, 0.0], 1.0)
