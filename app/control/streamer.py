@@ -106,6 +106,7 @@ class ServoStreamer:
         self._following: np.ndarray | None = None  # what the current segment's plan passes towards (None: a stop)
         self._passing = False  # the target is reached: passing it at its pass-through velocity
         self._plan_end_s = 0.0  # when the plan being followed ends, in the segment's time (from its target)
+        self._slowest: tuple | None = None  # (peak, input) of the slowest plan over the limit the planning found
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
 
     @property
@@ -225,7 +226,8 @@ class ServoStreamer:
         when the pass-through velocity towards ``following`` is within ``KEEP_RELATIVE`` of the one it
         assumed, or when the re-plan would reach the target later than it does. That plan was checked when
         it was made and passes through the target at the pace it assumed; the following action's own
-        segment takes up the difference.
+        segment takes up the difference. Kept too where every re-plan would move the tool faster than the
+        planning limit: the plan being followed is under it.
 
         Why the last condition: late in a segment the arm is on the final phases of a time-synchronised
         jerk-limited profile, and Ruckig, asked from that state for an end velocity only slightly different
@@ -245,7 +247,8 @@ class ServoStreamer:
         if np.max(np.abs(wanted - assumed)) <= KEEP_RELATIVE * np.linalg.norm(assumed) + KEEP_ABS_RAD_S:
             return False
         saved = self._saved_input()
-        if self._plan_segment(following, max(remaining, self.servo_period_s), latest, hold_if_refused=False):
+        if self._plan_segment(following, max(remaining, self.servo_period_s), latest, hold_if_refused=False,
+                              over_margin=False):  # fmt: skip
             self._following = following
             return True
         self._restore_input(saved)  # unchanged input: Ruckig goes on with the plan it is following
@@ -263,9 +266,17 @@ class ServoStreamer:
          inp.minimum_duration, inp.max_velocity, self._holding, self._plan_end_s) = saved  # fmt: skip
 
     def _plan_segment(self, following: np.ndarray | None, duration_s: float, latest_s: float | None = None,
-                      hold_if_refused: bool = True) -> bool:  # fmt: skip
+                      hold_if_refused: bool = True, over_margin: bool = True) -> bool:  # fmt: skip
         """Plan towards the current target; False (and holding, unless ``hold_if_refused`` is False) when no
-        plan stays within the limits, or none reaches the target within ``latest_s`` (None: no bound)."""
+        plan stays within the limits, or none reaches the target within ``latest_s`` (None: no bound).
+
+        A pass-through velocity whose plans all move the tool faster than the planning limit is scaled down
+        like an infeasible one (a chunk that turns sharply while the arm moves fast, RTC's next chunk taking
+        over: passing the target slower lets the turn stay under it). Only if no scale gets under is the
+        slowest of those plans followed, and counted in :attr:`over_margin_plans` (``over_margin`` False: refused
+        at the first scale above it instead): the checker, the last line, judges each of its ticks; refusing a
+        target here would stop the arm even where every tick is inside."""
+        self._slowest = None
         clamped = self._target
         velocity = self._pass_through_velocity(following)
         inp = self._inp
@@ -292,6 +303,13 @@ class ServoStreamer:
             if plan is not None:
                 self._plan_end_s = self._segment_steps * self.servo_period_s + plan.duration
                 return True
+            if self._slowest is not None and not over_margin:
+                break  # refused: the next scales would cost their re-plans in this servo tick for nothing
+        if self._slowest is not None and over_margin:
+            self.over_margin_plans += 1
+            self._restore_input(self._slowest[1])
+            self._plan_end_s = self._segment_steps * self.servo_period_s + self._plan().duration
+            return True
         if hold_if_refused:
             self._hold()
         return False
@@ -311,9 +329,8 @@ class ServoStreamer:
         forced to take longer with the same end velocity, Ruckig slows down mid-segment or swings past the
         target to use the time, where lower velocity limits make it cruise slower. A re-planned plan that is not
         ``acceptable`` is skipped. Should none get under the limit (a chunk that turns while the arm moves fast:
-        Ruckig's joint profiles add up to a faster tool through the turn), the slowest acceptable one is
-        followed and counted in :attr:`over_margin_plans`: the checker, the last line, judges each of its ticks,
-        as it did before this planning; refusing it here would stop the arm even where every tick is inside."""
+        Ruckig's joint profiles add up to a faster tool through the turn), None, and the slowest acceptable one
+        is kept in ``self._slowest`` for :meth:`_plan_segment`."""
         inp = self._inp
         velocity = self._within_tool_speed(velocity)
         inp.target_velocity, inp.minimum_duration = velocity, duration_s
@@ -350,9 +367,9 @@ class ServoStreamer:
                 return plan
             if peak < best[0]:
                 best = (peak, self._saved_input())
-        self.over_margin_plans += 1
-        self._restore_input(best[1])
-        return self._plan()
+        if self._slowest is None or best[0] < self._slowest[0]:
+            self._slowest = best
+        return None
 
     def _tool_speed_now(self) -> float:
         """The tool speed the arm is already committed to whatever is planned from here: each joint's velocity

@@ -306,14 +306,10 @@ def test_a_steady_sideways_pace_below_the_tool_speed_limit_is_planned_within_it(
     speeds = servoj_tool_speeds(cfg, snapshot["commands"])
     assert len(speeds) > 100
     limit = cfg.safety.max_tool_speed_m_s * scale
-    # Every segment is planned at or below the planning margin of the limit, but for a plan the streamer could not get
-    # under it, which it counts and follows: in RTC, a next chunk taking over mid-motion reverses the pace while the
-    # arm moves at it (beside a busy core: 1 or 2 such plans in 7 of 12 RTC runs, 3 at most, 0.46 m/s; none in 36 runs
-    # of the other modes, whose chunks start where the last one ended). At most one per chunk taking over; the limit
-    # itself still holds, which the safety checker also judges every tick against (an episode it stopped fails above).
-    # 1e-3: ServoJ's joint values are rounded on the wire.
+    # Every segment is planned at or below the planning margin of the limit, in every mode: also in RTC, whose next
+    # chunk takes over mid-motion with the pace reversed (its hand-over re-plans above the margin are refused, the plan
+    # being followed kept). Before that, beside a busy core, 14 of 20 RTC runs followed 1 to 3 plans above the margin,
+    # up to 0.933 of the limit. 1e-3: ServoJ's joint values are rounded on the wire.
     figures = result.controller
-    takeovers = result.chunks - 1 if mode == "rtc" else 0
-    assert figures["over_margin_plans"] <= takeovers, (figures, result.chunks)
-    allowed = limit if figures["over_margin_plans"] else cfg.safety.tool_speed_planning_margin * limit
-    assert speeds.max() <= allowed * (1 + 1e-3), (speeds.max() / limit, figures)
+    assert figures["over_margin_plans"] == 0, (figures, result.chunks)
+    assert speeds.max() <= cfg.safety.tool_speed_planning_margin * limit * (1 + 1e-3), (speeds.max() / limit, figures)
