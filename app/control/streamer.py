@@ -227,7 +227,8 @@ class ServoStreamer:
         assumed, or when the re-plan would reach the target later than it does. That plan was checked when
         it was made and passes through the target at the pace it assumed; the following action's own
         segment takes up the difference. Kept too where every re-plan would move the tool faster than the
-        planning limit: the plan being followed is under it.
+        planning limit: the plan being followed was judged when it was made (under the limit, within the speed
+        the arm was committed to, or counted in :attr:`over_margin_plans`), and a re-plan would only add to it.
 
         Why the last condition: late in a segment the arm is on the final phases of a time-synchronised
         jerk-limited profile, and Ruckig, asked from that state for an end velocity only slightly different
