@@ -106,7 +106,6 @@ class ServoStreamer:
         self._following: np.ndarray | None = None  # what the current segment's plan passes towards (None: a stop)
         self._passing = False  # the target is reached: passing it at its pass-through velocity
         self._plan_end_s = 0.0  # when the plan being followed ends, in the segment's time (from its target)
-        self._slowest: tuple | None = None  # (peak, input) of the slowest plan over the limit the planning found
         self.reset(np.clip(np.zeros(DOFS), self.lower, self.upper))
 
     @property
@@ -277,7 +276,7 @@ class ServoStreamer:
         slowest of those plans followed, and counted in :attr:`over_margin_plans` (``over_margin`` False: refused
         at the first scale above it instead): the checker, the last line, judges each of its ticks; refusing a
         target here would stop the arm even where every tick is inside."""
-        self._slowest = None
+        slowest = None  # (peak, input, duration) of the slowest plan over the planning limit, at any scale
         clamped = self._target
         velocity = self._pass_through_velocity(following)
         inp = self._inp
@@ -300,28 +299,31 @@ class ServoStreamer:
                     return False
                 return scale == 0.0 or self._extrema_within(plan, low, high)
 
-            plan = self._plan_within_tool_speed(velocity * scale, duration_s, acceptable)
+            plan, over = self._plan_within_tool_speed(velocity * scale, duration_s, acceptable)
             if plan is not None:
                 self._plan_end_s = self._segment_steps * self.servo_period_s + plan.duration
                 return True
-            if self._slowest is not None and not over_margin:
+            if over is not None and (slowest is None or over[0] < slowest[0]):
+                slowest = over
+            if slowest is not None and not over_margin:
                 break  # refused: the next scales would cost their re-plans in this servo tick for nothing
-        if self._slowest is not None and over_margin:
+        if slowest is not None and over_margin:
             self.over_margin_plans += 1
-            self._restore_input(self._slowest[1])
-            self._plan_end_s = self._segment_steps * self.servo_period_s + self._plan().duration
+            _, saved, duration = slowest
+            self._restore_input(saved)
+            self._plan_end_s = self._segment_steps * self.servo_period_s + duration
             return True
         if hold_if_refused:
             self._hold()
         return False
 
-    def _plan_within_tool_speed(self, velocity: np.ndarray, duration_s: float,
-                                acceptable: Callable[[Trajectory], bool]) -> Trajectory | None:  # fmt: skip
+    def _plan_within_tool_speed(self, velocity: np.ndarray, duration_s: float, acceptable: Callable[[Trajectory], bool]
+                                ) -> tuple[Trajectory | None, tuple | None]:  # fmt: skip
         """The plan to the target passing it at ``velocity`` (slowed to the planning limit's tool speed), taking
         at least ``duration_s``, re-planned slower until no servo tick of it moves the tool faster than that
-        limit (or than the arm is already committed to, see :meth:`_tool_speed_now`). None if Ruckig finds no
-        plan or the first is not ``acceptable`` (joint limits, path: checked before any FK). Leaves the input set
-        to the plan returned (the joint velocity limits of a plan hold for that plan only).
+        limit (or than the arm is already committed to, see :meth:`_tool_speed_now`), and None; (None, None) if
+        Ruckig finds no plan or the first is not ``acceptable`` (joint limits, path: checked before any FK).
+        Leaves the input set to the plan returned (the joint velocity limits of a plan hold for that plan only).
 
         Slower means first the joints' velocity limits lowered to the speeds the plan reached times the excess,
         then (where they do not bind: Ruckig does not always reach a lowered limit from a state above it) the
@@ -330,25 +332,25 @@ class ServoStreamer:
         forced to take longer with the same end velocity, Ruckig slows down mid-segment or swings past the
         target to use the time, where lower velocity limits make it cruise slower. A re-planned plan that is not
         ``acceptable`` is skipped. Should none get under the limit (a chunk that turns while the arm moves fast:
-        Ruckig's joint profiles add up to a faster tool through the turn), None, and the slowest acceptable one
-        is kept in ``self._slowest`` for :meth:`_plan_segment`."""
+        Ruckig's joint profiles add up to a faster tool through the turn), None and the slowest acceptable one as
+        (its peak tool speed, the input that gives it, its duration), for :meth:`_plan_segment`."""
         inp = self._inp
         velocity = self._within_tool_speed(velocity)
         inp.target_velocity, inp.minimum_duration = velocity, duration_s
         inp.max_velocity = self.max_velocity
         plan = self._plan()
         if plan is None or not acceptable(plan):
-            return None
+            return None, None
         if self._tool_position is None:
-            return plan
+            return plan, None
         allowed = self.max_tool_speed_m_s
         peak, ticks = self._peak_tool_speed(plan)
         if peak <= allowed:
-            return plan
+            return plan, None
         allowed = max(allowed, self._tool_speed_now())  # over the limit: is it the speed the arm already has?
         if peak <= allowed:
-            return plan
-        best, first_duration = (peak, self._saved_input()), plan.duration
+            return plan, None
+        best, first_duration = (peak, self._saved_input(), plan.duration), plan.duration
         for attempt in range(2 * TOOL_SPEED_ATTEMPTS):
             if attempt < TOOL_SPEED_ATTEMPTS:  # each joint's limit down to the speed it reached, times the excess
                 joint_speeds = np.abs(np.diff(ticks, axis=0)).max(axis=0) / self.servo_period_s
@@ -365,12 +367,10 @@ class ServoStreamer:
                 continue
             peak, ticks = self._peak_tool_speed(plan)
             if peak <= allowed:
-                return plan
+                return plan, None
             if peak < best[0]:
-                best = (peak, self._saved_input())
-        if self._slowest is None or best[0] < self._slowest[0]:
-            self._slowest = best
-        return None
+                best = (peak, self._saved_input(), plan.duration)
+        return None, best
 
     def _tool_speed_now(self) -> float:
         """The tool speed the arm is already committed to whatever is planned from here: each joint's velocity
