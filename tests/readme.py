@@ -85,8 +85,8 @@ def run_readme_chain(base: Path) -> CalibratedCopy:
     with_headroom(copy / "configs" / "sim.yaml")  # these lines check calibration, not timing
     make_tiny_policy(copy / "models" / "tiny-pi05", load_config(copy / "configs" / "sim.yaml"))
     lines = readme_commands()
-    beside = [line for line in lines if any(f" {cmd} " in f"{line} " for cmd in BESIDE)]
-    last = [line for line in lines if any(f" {cmd} " in f"{line} " for cmd in AFTER_BOTH)]
+    beside = [line for line in lines if _runs_one_of(line, BESIDE)]
+    last = [line for line in lines if _runs_one_of(line, AFTER_BOTH)]
     first = [line for line in lines if line not in beside and line not in last]
     with ThreadPoolExecutor(1) as lane:
         beside_done = lane.submit(lambda: {line: run_line(line, copy) for line in beside})
@@ -96,6 +96,11 @@ def run_readme_chain(base: Path) -> CalibratedCopy:
     return CalibratedCopy(copy, {line: results[line] for line in lines})
 
 
+def _runs_one_of(line: str, commands) -> bool:
+    """Whether the README line runs one of ``commands`` (whole words: a command and its options)."""
+    return any(f" {command} " in f"{line} " for command in commands)
+
+
 def run_line(line: str, cwd: Path) -> subprocess.CompletedProcess:
-    stdin = next((text for key, text in OPERATOR_INPUT.items() if f" {key} " in f"{line} "), None)
+    stdin = next((text for key, text in OPERATOR_INPUT.items() if _runs_one_of(line, (key,))), None)
     return subprocess.run(argv(line), cwd=cwd, input=stdin, capture_output=True, text=True, timeout=300)
